@@ -53,7 +53,142 @@ def print_json(obj) -> None:
 
 
 # ------------------------------------------------------------------ upsample / info
-# (filled in below)
+INPUT_PANEL = "Input"
+MODEL_PANEL = "Model"
+OUTPUT_PANEL = "Output"
+
+
+def _format_rate(rate: float) -> str:
+    """4.0 -> '4', 2.5 -> '2.5' (for file names and summaries)."""
+    return f"{rate:g}"
+
+
+def _default_output(input_path: Path, rate: float) -> Path:
+    return input_path.with_name(f"{input_path.stem}_x{_format_rate(rate)}{input_path.suffix}")
+
+
+@app.command(no_args_is_help=True)
+def upsample(
+    input: Path = typer.Argument(..., help="Point cloud to upsample: .ply, .xyz/.txt/.pts or .pcd.", show_default=False),
+    rate: Optional[float] = typer.Option(
+        None, "--rate", "-r", help="Total upsampling factor, any real >= 1 [default: the model's rate ** iters].",
+        rich_help_panel=MODEL_PANEL, show_default=False,
+    ),
+    iters: Optional[int] = typer.Option(
+        None, "--iters", "-i", help="Passes of the model, each feeding the next [default: fewest reaching --rate].",
+        rich_help_panel=MODEL_PANEL, show_default=False,
+    ),
+    model: Optional[Path] = typer.Option(
+        None, "--model", "-m", help="ONNX model file [default: the bundled model].", rich_help_panel=MODEL_PANEL,
+        show_default=False,
+    ),
+    threads: Optional[int] = typer.Option(
+        None, "--threads", "-t", min=1, help="CPU threads for onnxruntime [default: all cores].", rich_help_panel=MODEL_PANEL,
+        show_default=False,
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the FPS start points; same seed, same output.", rich_help_panel=MODEL_PANEL),
+    output: Optional[Path] = typer.Option(
+        None, "--output", "-o", help="Output file; the extension picks the format [default: INPUT_x<rate> beside the input].",
+        rich_help_panel=OUTPUT_PANEL, show_default=False,
+    ),
+    force: bool = typer.Option(False, "--force", "-f", help="Overwrite the output if it exists.", rich_help_panel=OUTPUT_PANEL),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=OUTPUT_PANEL),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout instead of the path.", rich_help_panel=OUTPUT_PANEL),
+    verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
+):
+    """Upsample a point cloud with PU-Net: tile, infer, merge by FPS, repeat.
+
+    Example: puup upsample scan.ply            (x4 with the bundled model, writes scan_x4.ply)
+             puup upsample scan.pcd --iters 2  (x16 in two passes)
+    """
+    import time
+
+    from puup.io import point_format, read_points, write_points
+    from puup.model import Model
+    from puup.upsample import plan_passes, upsample_points
+
+    with handle_errors(verbose):
+        t0 = time.perf_counter()
+        point_format(input)
+        if output is not None:
+            point_format(output)
+        net = Model(model, threads=threads)
+        cloud = read_points(input)
+        plans = plan_passes(len(cloud.points), net.rate, rate=rate, iters=iters)
+        total_rate = rate if rate is not None else plans[-1].n_out / len(cloud.points)
+        out_path = output if output is not None else _default_output(input, total_rate)
+        if out_path.exists() and not force:
+            raise InputError(f"{out_path} exists; pass --force to overwrite or choose another -o")
+        if cloud.n_dropped and not quiet:
+            err_console.print(f"[yellow]Warning:[/yellow] dropped {cloud.n_dropped:,} points with non-finite coordinates")
+        progress, task = None, None
+        if not quiet:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            progress = Progress(
+                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                console=err_console, transient=True,
+            )
+            progress.start()
+
+        def on_pass(i: int, n: int, n_in: int) -> None:
+            nonlocal task
+            if progress is not None:
+                task = progress.add_task(f"pass {i + 1}/{n}: {n_in:,} points", total=None)
+
+        def on_batch(done: int, total: int) -> None:
+            if progress is not None and task is not None:
+                progress.update(task, completed=done, total=total)
+
+        try:
+            result = upsample_points(cloud.points, net, rate=rate, iters=iters, seed=seed, on_pass=on_pass, on_batch=on_batch)
+        finally:
+            if progress is not None:
+                progress.stop()
+        written = write_points(out_path, result.points, force=force)
+        seconds = time.perf_counter() - t0
+        passes = " then ".join(f"x{net.rate} ({p.patches:,} patches)" for p in result.passes)
+        if as_json:
+            print_json({
+                "output": str(written), "input_points": len(cloud.points), "dropped_nonfinite": cloud.n_dropped,
+                "output_points": len(result.points), "rate": total_rate, "model": str(net.path), "seconds": seconds,
+                "passes": [vars(p) for p in result.passes],
+            })
+        else:
+            sys.stdout.write(f"{written}\n")
+        if not quiet:
+            err_console.print(
+                f"Wrote {written} ({len(result.points):,} points = x{_format_rate(total_rate)} of {len(cloud.points):,}; "
+                f"{passes}, FPS to {len(result.points):,}; {seconds:.1f} s) -> puup reconstruct {written}"
+            )
+
+
+@app.command(no_args_is_help=False)
+def info(
+    model: Optional[Path] = typer.Argument(None, help="ONNX model file [default: the bundled model].", show_default=False),
+    as_json: bool = typer.Option(False, "--json", help="Print the metadata as JSON."),
+    verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures."),
+):
+    """Print a model's metadata: rate, patch size, normalisation, training provenance.
+
+    Example: puup info            (the bundled model)
+             puup info runs/exp/model.onnx --json
+    """
+    from puup.model import Model
+
+    with handle_errors(verbose):
+        net = Model(model)
+        meta = net.info.metadata
+        if as_json:
+            print_json({"path": str(net.path), **meta})
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=str(net.path), show_header=False)
+        for key, value in meta.items():
+            table.add_row(key, value if isinstance(value, str) else json.dumps(value))
+        Console().print(table)
 
 # ------------------------------------------------------------------ eval
 # (puup eval: see puup/metrics.py)

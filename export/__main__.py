@@ -1,0 +1,21 @@
+"""python -m export CHECKPOINT -o MODEL.onnx: export a training checkpoint to ONNX."""
+
+from __future__ import annotations
+
+import argparse
+
+from export.onnx_export import export_onnx, load_checkpoint_model
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(prog="python -m export", description=__doc__)
+    parser.add_argument("checkpoint", help="a checkpoint written by puup train (runs/NAME/*.pt)")
+    parser.add_argument("-o", "--output", required=True, help="where to write the .onnx file")
+    args = parser.parse_args()
+    model, ckpt = load_checkpoint_model(args.checkpoint)
+    report = export_onnx(model, args.output, provenance=ckpt.get("provenance"), metrics=ckpt.get("metrics"))
+    print(f"Wrote {args.output} (onnxruntime vs torch max |diff| {report.max_abs_diff:.2g} <= {report.tolerance:g})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Load a puup ONNX model, validate its metadata, run batches of patches."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from puup import defaults
+from puup.errors import InputError
+
+# Keys every model file must carry, and the JSON type of each.
+REQUIRED_KEYS = {
+    "puup_format_version": int,
+    "rate": int,
+    "patch_size": int,
+    "normalisation": dict,
+    "input_ordering": dict,
+    "network": dict,
+}
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a model file says about itself (its `metadata_props`, decoded)."""
+
+    path: Path
+    rate: int
+    patch_size: int
+    normalisation: str
+    input_ordering: str
+    metadata: dict
+
+
+def default_model_path() -> Path:
+    """The model bundled with the package."""
+    return Path(str(resources.files("puup.models").joinpath(defaults.DEFAULT_MODEL_NAME)))
+
+
+def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
+    """Decode and validate metadata_props; InputError names the first bad key."""
+    meta = {}
+    for key, raw in props.items():
+        try:
+            meta[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            raise InputError(f"model {path}: metadata key {key!r} is not valid JSON; re-export the model") from None
+    for key, kind in REQUIRED_KEYS.items():
+        if key not in meta:
+            raise InputError(f"model {path}: metadata key {key!r} is missing; export it with `python -m export`")
+        if not isinstance(meta[key], kind) or isinstance(meta[key], bool):
+            raise InputError(f"model {path}: metadata key {key!r} should be {kind.__name__}, got {meta[key]!r}")
+    version = meta["puup_format_version"]
+    if version != defaults.METADATA_FORMAT_VERSION:
+        raise InputError(
+            f"model {path}: metadata format version {version} is not supported (this puup reads "
+            f"{defaults.METADATA_FORMAT_VERSION}); upgrade puup or re-export the model"
+        )
+    norm = meta["normalisation"].get("type")
+    if norm != "unit_sphere":
+        raise InputError(f"model {path}: metadata key 'normalisation' has unknown type {norm!r}")
+    order = meta["input_ordering"].get("type")
+    if order != "fps_prefix":
+        raise InputError(f"model {path}: metadata key 'input_ordering' has unknown type {order!r}")
+    if meta["rate"] < 2 or meta["patch_size"] < 8:
+        raise InputError(f"model {path}: metadata rate={meta['rate']} patch_size={meta['patch_size']} are not usable")
+    return ModelInfo(path, meta["rate"], meta["patch_size"], norm, order, meta)
+
+
+class Model:
+    """An onnxruntime session over a puup model file.
+
+    `run(patches)` takes ``(B, patch_size, 3) float32`` normalised, FPS-ordered patches and
+    returns ``(B, rate * patch_size, 3) float32``.
+    """
+
+    def __init__(self, path: str | Path | None = None, *, threads: int | None = None):
+        import onnxruntime as ort
+
+        self.path = Path(path) if path is not None else default_model_path()
+        if not self.path.is_file():
+            raise InputError(f"model file {self.path} does not exist; check --model")
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        if threads:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"model file {self.path} is not a loadable ONNX model ({first[:160]}); check --model") from None
+        props = self.session.get_modelmeta().custom_metadata_map
+        self.info = parse_metadata(dict(props), self.path)
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or inputs[0].shape[-2:] != [self.info.patch_size, 3]:
+            raise InputError(
+                f"model {self.path}: input {[i.shape for i in inputs]} does not match patch_size={self.info.patch_size}"
+            )
+        self.input_name = inputs[0].name
+
+    @property
+    def rate(self) -> int:
+        return self.info.rate
+
+    @property
+    def patch_size(self) -> int:
+        return self.info.patch_size
+
+    def run(self, patches: np.ndarray) -> np.ndarray:
+        """patches: (B, patch_size, 3) float32 -> (B, rate * patch_size, 3) float32."""
+        if patches.ndim != 3 or patches.shape[1:] != (self.patch_size, 3):
+            raise ValueError(f"patches must have shape (B, {self.patch_size}, 3), got {patches.shape}")
+        out = self.session.run(None, {self.input_name: np.ascontiguousarray(patches, dtype=np.float32)})[0]
+        return out

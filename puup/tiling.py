@@ -1,0 +1,76 @@
+"""Cut a cloud into overlapping patches of the model's size, and merge patch outputs.
+
+Tiling rule: ceil(overlap * N / P) seeds by farthest point sampling; each patch is the P
+nearest points of its seed. Any point no patch contains becomes a seed of a further round
+(seeds chosen by FPS among the uncovered points), until every point is in a patch. With
+overlap = 2 each point lies in about two patches on average.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from puup import defaults
+from puup.geometry import knn_points, sample_farthest_points
+
+
+class Tiling(NamedTuple):
+    """``seeds (S,) int64`` and ``patches (S, P) int64``, both indices into the points;
+    each patch row starts with its seed and is sorted by distance from it."""
+
+    seeds: np.ndarray
+    patches: np.ndarray
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """(N,) int64: how many patches contain each point (N inferred from the indices)."""
+        return np.bincount(self.patches.ravel())
+
+
+def extract_patches(points: np.ndarray, patch_size: int, *, overlap: float = defaults.PATCH_OVERLAP, start: int = 0) -> Tiling:
+    """Tile `points` (N, 3) float64 into patches of `patch_size` points covering every point.
+
+    A cloud smaller than one patch becomes one patch with its points repeated cyclically
+    (duplicates sort last in the FPS order, so every FPS prefix is still spread out).
+    start: index of the first FPS seed.
+    """
+    n = len(points)
+    if patch_size < 1:
+        raise ValueError(f"patch_size must be >= 1, got {patch_size}")
+    if overlap < 1:
+        raise ValueError(f"overlap must be >= 1, got {overlap}")
+    if n <= patch_size:
+        order = np.argsort(np.linalg.norm(points - points[start], axis=1), kind="stable")
+        return Tiling(np.array([start], np.int64), np.resize(order, patch_size)[None].astype(np.int64))
+    count = min(n, math.ceil(overlap * n / patch_size))
+    seeds = sample_farthest_points(points, count, start=start)
+    patches = knn_points(points, points[seeds], patch_size).idx
+    covered = np.zeros(n, bool)
+    covered[patches.ravel()] = True
+    all_seeds, all_patches = [seeds], [patches]
+    while not covered.all():
+        left = np.flatnonzero(~covered)
+        extra = left[sample_farthest_points(points[left], max(1, math.ceil(len(left) / patch_size)))]
+        more = knn_points(points, points[extra], patch_size).idx
+        covered[more.ravel()] = True
+        all_seeds.append(extra)
+        all_patches.append(more)
+    return Tiling(np.concatenate(all_seeds), np.concatenate(all_patches))
+
+
+def order_patch_fps(patch: np.ndarray) -> np.ndarray:
+    """FPS order of one normalised patch (P, 3) float32, from index 0: (P,) int64."""
+    return sample_farthest_points(patch, len(patch), start=0, exact=True)
+
+
+def merge_patches(candidates: np.ndarray, count: int, *, start: int = 0) -> np.ndarray:
+    """Reduce the pooled patch outputs (M, 3) float64 to exactly `count` points by FPS.
+
+    Returns (count, 3) float64. Uses bucket FPS above geometry.EXACT_FPS_MAX_POINTS.
+    """
+    if not 1 <= count <= len(candidates):
+        raise ValueError(f"count must be in [1, {len(candidates)}], got {count}")
+    return candidates[sample_farthest_points(candidates, count, start=start)]

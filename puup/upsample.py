@@ -1,0 +1,146 @@
+"""The upsampling pipeline: tile -> normalise -> infer -> merge, repeated per pass."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from puup import defaults
+from puup.errors import InputError
+from puup.geometry import denormalise_patches, normalise_patches
+from puup.model import Model
+from puup.tiling import extract_patches, merge_patches, order_patch_fps
+
+# Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
+RATE_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class PassPlan:
+    """One pass: points in, points out (after the FPS merge)."""
+
+    n_in: int
+    n_out: int
+
+
+@dataclass
+class PassStats:
+    n_in: int
+    n_out: int
+    patches: int
+    candidates: int
+    mean_coverage: float
+    seconds: float
+
+
+@dataclass
+class UpsampleResult:
+    """``points (M, 3) float64`` and what each pass did."""
+
+    points: np.ndarray
+    rate: float
+    passes: list[PassStats] = field(default_factory=list)
+
+
+def plan_passes(n: int, model_rate: int, *, rate: float | None = None, iters: int | None = None) -> list[PassPlan]:
+    """How many passes and how many points each yields.
+
+    rate: total factor (any real >= 1); default model_rate ** iters (iters default 1).
+    iters: number of passes; default the fewest x`model_rate` passes reaching `rate`.
+    Every pass but the last keeps model_rate x its input; the last is reduced by FPS to
+    exactly round(rate * n). rate 2 -> one x4 pass, FPS to 2n; rate 16 -> two passes.
+    """
+    if iters is not None and iters < 1:
+        raise InputError(f"--iters must be >= 1, got {iters}")
+    if rate is None:
+        rate = float(model_rate ** (iters or 1))
+    if not math.isfinite(rate) or rate < 1:
+        raise InputError(f"--rate must be a number >= 1, got {rate}")
+    needed = max(1, math.ceil(math.log(rate) / math.log(model_rate) - RATE_TOLERANCE))
+    if iters is None:
+        iters = needed
+    elif iters < needed:
+        raise InputError(
+            f"--rate {rate:g} needs {needed} passes of the model's x{model_rate}, but --iters is {iters}; "
+            f"raise --iters to {needed} or leave it out"
+        )
+    plans, current = [], n
+    for i in range(iters):
+        out = round(rate * n) if i == iters - 1 else current * model_rate
+        plans.append(PassPlan(current, out))
+        current = out
+    return plans
+
+
+def upsample_pass(
+    points: np.ndarray,
+    model: Model,
+    n_out: int,
+    *,
+    batch_size: int = defaults.BATCH_SIZE,
+    start: int = 0,
+    on_batch: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, PassStats]:
+    """One pass: points (N, 3) float64 -> (n_out, 3) float64.
+
+    on_batch(done, total) is called after each batch of patches (progress bars).
+    """
+    t0 = time.perf_counter()
+    tiling = extract_patches(points, model.patch_size, start=start)
+    total = len(tiling.patches)
+    outputs = np.empty((total, model.rate * model.patch_size, 3), np.float64)
+    for lo in range(0, total, batch_size):
+        rows = tiling.patches[lo : lo + batch_size]
+        norm = normalise_patches(points[rows])
+        ordered = np.stack([p[order_patch_fps(p)] for p in norm.points])
+        out = model.run(ordered)
+        outputs[lo : lo + len(rows)] = denormalise_patches(out, norm.centers, norm.scales)
+        if on_batch is not None:
+            on_batch(min(lo + batch_size, total), total)
+    candidates = outputs.reshape(-1, 3)
+    merged = merge_patches(candidates, n_out, start=0)
+    cov = tiling.coverage
+    stats = PassStats(len(points), n_out, total, len(candidates), float(cov.mean()), time.perf_counter() - t0)
+    return merged, stats
+
+
+def upsample_points(
+    points: np.ndarray,
+    model: Model,
+    *,
+    rate: float | None = None,
+    iters: int | None = None,
+    seed: int = defaults.SEED,
+    batch_size: int = defaults.BATCH_SIZE,
+    on_pass: Callable[[int, int, int], None] | None = None,
+    on_batch: Callable[[int, int], None] | None = None,
+) -> UpsampleResult:
+    """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
+
+    seed picks the first FPS seed of each pass, so the same input, seed and model give
+    the same output bit for bit. on_pass(i, n_passes, n_patches_estimate) announces each pass.
+    Raises InputError for fewer than defaults.MIN_POINTS points.
+    """
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    n = len(points)
+    if n < defaults.MIN_POINTS:
+        raise InputError(f"the cloud has {n} finite points; puup needs at least {defaults.MIN_POINTS}")
+    if np.ptp(points, axis=0).max() <= defaults.MIN_PATCH_RADIUS:
+        raise InputError("all points are at one location; there is no surface to upsample")
+    plans = plan_passes(n, model.rate, rate=rate, iters=iters)
+    rng = np.random.default_rng(seed)
+    result = UpsampleResult(points, float(rate if rate is not None else plans[-1].n_out / n))
+    current = points
+    for i, plan in enumerate(plans):
+        if on_pass is not None:
+            on_pass(i, len(plans), plan.n_in)
+        start = int(rng.integers(len(current)))
+        current, stats = upsample_pass(current, model, plan.n_out, batch_size=batch_size, start=start, on_batch=on_batch)
+        result.passes.append(stats)
+    result.points = current
+    return result

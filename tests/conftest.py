@@ -1,0 +1,53 @@
+"""Shared fixtures: a tiny exported model (torch), assert_close, data paths."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def assert_close(actual, expected, *, atol: float = 0.0, rtol: float = 0.0) -> None:
+    """Shapes must match exactly, values within atol + rtol * |expected|."""
+    actual, expected = np.asarray(actual), np.asarray(expected)
+    assert actual.shape == expected.shape, f"shape {actual.shape} != {expected.shape}"
+    np.testing.assert_allclose(actual, expected, atol=atol, rtol=rtol)
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip(f"shared data folder {SHARED} is not present")
+    return SHARED
+
+
+def tiny_network_config():
+    from training.config import NetworkConfig
+
+    # 64 -> 256 points; levels of 64/32/16/8 centroids, 8 neighbours each; small widths.
+    return NetworkConfig(
+        num_points=64,
+        nsample=(8, 8, 8, 8),
+        radii=(0.2, 0.4, 0.6, 0.8),
+        mlps=((16, 16), (16, 32), (32, 32), (32, 64)),
+        feature_channels=16,
+        expansion=(32, 16),
+        reconstruction=(16, 3),
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """(torch model, path of its ONNX export): He-initialised, not trained."""
+    torch = pytest.importorskip("torch")
+    from export.onnx_export import export_onnx
+    from training.network import PUNet
+
+    torch.manual_seed(0)
+    model = PUNet(tiny_network_config()).eval()
+    path = tmp_path_factory.mktemp("model") / "tiny.onnx"
+    export_onnx(model, path, provenance={"data": "none", "note": "untrained test model"})
+    return model, path

@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+import pytest
+
+onnx = pytest.importorskip("onnx")
+torch = pytest.importorskip("torch")
+
+from export.onnx_export import (  # noqa: E402
+    PARITY_TOLERANCE,
+    check_default_domain,
+    check_parity,
+    random_unit_patches,
+)
+from puup.model import Model  # noqa: E402
+
+
+def test_all_nodes_in_default_domain(tiny_model):
+    _, path = tiny_model
+    check_default_domain(path)
+    domains = {n.domain for n in onnx.load(str(path)).graph.node}
+    assert domains <= {"", "ai.onnx"}
+
+
+def test_onnxruntime_matches_torch_on_random_patches(tiny_model):
+    model, path = tiny_model
+    report = check_parity(model, path, seed=5)
+    assert report.max_abs_diff <= PARITY_TOLERANCE
+    assert report.patches == 4
+
+
+def test_dynamic_batch_axis(tiny_model):
+    model, path = tiny_model
+    net = Model(path)
+    for b in (1, 5, 9):
+        x = random_unit_patches(b, 64, seed=b)
+        out = net.run(x)
+        with torch.no_grad():
+            want = model(torch.from_numpy(x)).numpy()
+        assert out.shape == (b, 256, 3)
+        np.testing.assert_allclose(out, want, atol=PARITY_TOLERANCE)
+
+
+def test_metadata_is_json_and_drives_the_runtime(tiny_model):
+    _, path = tiny_model
+    props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    meta = {k: json.loads(v) for k, v in props.items()}
+    assert meta["puup_format_version"] == 1
+    assert meta["rate"] == 4 and meta["patch_size"] == 64
+    assert meta["network"]["radii"] == [0.2, 0.4, 0.6, 0.8]
+    assert meta["training"]["data"] == "none"
+    net = Model(path)
+    assert (net.rate, net.patch_size) == (4, 64)
+
+
+def test_parity_check_catches_a_different_model(tiny_model):
+    model, path = tiny_model
+    from training.network import PUNet
+
+    torch.manual_seed(123)
+    other = PUNet(model.config)
+    with pytest.raises(ValueError, match="differs from torch"):
+        check_parity(other, path)
+
+
+def test_random_unit_patches_are_normalised():
+    x = random_unit_patches(3, 128, seed=0)
+    assert x.shape == (3, 128, 3) and x.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(x, axis=2).max(axis=1), 1.0, atol=1e-6)

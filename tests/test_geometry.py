@@ -1,0 +1,89 @@
+import numpy as np
+import pytest
+
+from puup.geometry import (
+    denormalise_patches,
+    knn_points,
+    normalise_patches,
+    sample_farthest_points,
+    sample_farthest_points_naive,
+)
+
+from conftest import assert_close
+
+
+def cloud(n, seed=0):
+    return np.random.default_rng(seed).normal(size=(n, 3))
+
+
+def test_fps_hand_case():
+    pts = np.array([[0.0, 0, 0], [1, 0, 0], [10, 0, 0], [5, 0, 0]])
+    assert sample_farthest_points(pts, 3, start=0, exact=True).tolist() == [0, 2, 3]
+
+
+@pytest.mark.parametrize("n,k,start", [(10, 4, 0), (200, 50, 7), (1000, 1000, 3)])
+def test_exact_fps_matches_naive(n, k, start):
+    pts = cloud(n, 1)
+    assert_close(sample_farthest_points(pts, k, start=start, exact=True), sample_farthest_points_naive(pts, k, start=start))
+
+
+def test_exact_fps_prefix_is_fps_set():
+    pts = cloud(500, 2)
+    full = sample_farthest_points(pts, 500, exact=True)
+    assert_close(full[:37], sample_farthest_points(pts, 37, exact=True))
+
+
+@pytest.mark.parametrize("n,k", [(10_000, 3000), (50_000, 20_000)])
+def test_bucket_fps_distinct_deterministic(n, k):
+    pts = cloud(n, 3)
+    a = sample_farthest_points(pts, k, exact=False, start=5)
+    b = sample_farthest_points(pts, k, exact=False, start=5)
+    assert a.dtype == np.int64 and len(np.unique(a)) == k
+    assert np.array_equal(a, b)
+
+
+def test_bucket_fps_spreads_points_like_exact():
+    # FPS leaves no large hole: the covering radius is close to the exact algorithm's
+    pts = np.random.default_rng(4).uniform(size=(20_000, 3))
+    from scipy.spatial import cKDTree
+
+    def cover(idx):
+        return cKDTree(pts[idx]).query(pts)[0].max()
+
+    exact = cover(sample_farthest_points(pts, 500, exact=True))
+    bucket = cover(sample_farthest_points(pts, 500, exact=False))
+    assert bucket < 1.25 * exact
+
+
+def test_fps_rejects_bad_k():
+    with pytest.raises(ValueError, match=r"k must be in \[1, 10\], got 11"):
+        sample_farthest_points(cloud(10), 11)
+
+
+def test_fps_rejects_bad_shape():
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\), got \(10, 2\)"):
+        sample_farthest_points(np.zeros((10, 2)), 3)
+
+
+def test_knn_sorted_and_self_first():
+    pts = cloud(100, 5)
+    res = knn_points(pts, pts[:10], 4)
+    assert res.idx.shape == (10, 4) and res.idx.dtype == np.int64
+    assert_close(res.idx[:, 0], np.arange(10))
+    assert (np.diff(res.dists, axis=1) >= 0).all()
+
+
+def test_normalise_round_trip_keeps_georeferenced_precision():
+    base = np.array([512_345.678, 5_403_210.123, 250.0])
+    patches = base + cloud(64, 6).reshape(2, 32, 3) * 0.5
+    norm = normalise_patches(patches)
+    assert norm.points.dtype == np.float32
+    assert_close(np.linalg.norm(norm.points, axis=2).max(axis=1), [1.0, 1.0], atol=1e-6)
+    back = denormalise_patches(norm.points, norm.centers, norm.scales)
+    # float32 in a unit sphere of radius ~1.5 m: well under a millimetre
+    assert np.abs(back - patches).max() < 1e-6
+
+
+def test_normalise_rejects_degenerate_patch():
+    with pytest.raises(ValueError, match="all its points at one location"):
+        normalise_patches(np.ones((1, 8, 3)))

@@ -1,0 +1,67 @@
+import json
+
+import pytest
+
+onnx = pytest.importorskip("onnx")
+
+from puup.errors import InputError  # noqa: E402
+from puup.model import Model, default_model_path, parse_metadata  # noqa: E402
+
+
+def rewrite_metadata(src, dst, change):
+    proto = onnx.load(str(src))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    change(meta)
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        e = proto.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.save(proto, str(dst))
+    return dst
+
+
+def test_bundled_model_loads():
+    net = Model()
+    assert net.path == default_model_path()
+    assert net.rate == 4 and net.patch_size in (256, 1024)
+    assert net.info.metadata["training"], "the bundled model must say how it was trained"
+
+
+def test_missing_key_is_named(tiny_model, tmp_path):
+    _, path = tiny_model
+    bad = rewrite_metadata(path, tmp_path / "m.onnx", lambda m: m.pop("rate"))
+    with pytest.raises(InputError, match="metadata key 'rate' is missing"):
+        Model(bad)
+
+
+def test_non_json_value_is_named(tiny_model, tmp_path):
+    _, path = tiny_model
+    bad = rewrite_metadata(path, tmp_path / "m.onnx", lambda m: m.update(patch_size="{'a': 1"))
+    with pytest.raises(InputError, match="metadata key 'patch_size' is not valid JSON"):
+        Model(bad)
+
+
+def test_wrong_type_is_named(tiny_model, tmp_path):
+    _, path = tiny_model
+    bad = rewrite_metadata(path, tmp_path / "m.onnx", lambda m: m.update(rate=json.dumps("four")))
+    with pytest.raises(InputError, match="metadata key 'rate' should be int"):
+        Model(bad)
+
+
+def test_unsupported_version(tmp_path):
+    props = {"puup_format_version": "99"}
+    with pytest.raises(InputError, match="format version 99 is not supported"):
+        parse_metadata({**props, "rate": "4", "patch_size": "64", "normalisation": '{"type": "unit_sphere"}',
+                        "input_ordering": '{"type": "fps_prefix"}', "network": "{}"}, tmp_path / "x.onnx")
+
+
+def test_corrupt_model_file(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"this is not a protobuf" * 10)
+    with pytest.raises(InputError, match="is not a loadable ONNX model"):
+        Model(bad)
+
+
+def test_missing_model_file(tmp_path):
+    with pytest.raises(InputError, match="does not exist; check --model"):
+        Model(tmp_path / "nope.onnx")

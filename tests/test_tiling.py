@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+
+from puup.tiling import extract_patches, merge_patches, order_patch_fps
+
+
+def cloud(n, seed=0):
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("n,p", [(64, 64), (65, 64), (1000, 64), (5000, 256), (3000, 1024)])
+def test_every_point_in_a_patch(n, p):
+    t = extract_patches(cloud(n, 1), p)
+    assert t.patches.shape[1] == p
+    cov = np.bincount(t.patches.ravel(), minlength=n)
+    assert (cov >= 1).all()
+    assert len(cov) == n
+
+
+def test_overlap_is_about_two():
+    t = extract_patches(cloud(20_000, 2), 256)
+    cov = np.bincount(t.patches.ravel())
+    assert 1.9 < cov.mean() < 2.3
+
+
+def test_uneven_density_still_covered():
+    rng = np.random.default_rng(3)
+    dense = rng.normal(scale=0.01, size=(3000, 3))
+    sparse = rng.uniform(-5, 5, size=(200, 3))
+    pts = np.concatenate([dense, sparse])
+    t = extract_patches(pts, 128)
+    assert (np.bincount(t.patches.ravel(), minlength=len(pts)) >= 1).all()
+
+
+def test_patch_starts_at_its_seed():
+    pts = cloud(2000, 4)
+    t = extract_patches(pts, 128)
+    assert np.array_equal(t.patches[:, 0], t.seeds)
+
+
+def test_small_cloud_is_one_padded_patch():
+    t = extract_patches(cloud(20, 5), 64)
+    assert t.patches.shape == (1, 64)
+    assert set(t.patches[0].tolist()) == set(range(20))
+
+
+def test_order_patch_fps_is_a_permutation_from_zero():
+    p = cloud(256, 6).astype(np.float32)
+    order = order_patch_fps(p)
+    assert order[0] == 0 and sorted(order.tolist()) == list(range(256))
+
+
+def test_order_patch_fps_puts_duplicates_last():
+    base = cloud(40, 7).astype(np.float32)
+    p = np.concatenate([base, base[:24]])
+    order = order_patch_fps(p)
+    assert len(set(map(tuple, p[order[:40]].tolist()))) == 40
+
+
+@pytest.mark.parametrize("m,count", [(1000, 1), (1000, 999), (50_000, 12_345)])
+def test_merge_returns_exact_count_of_distinct_candidates(m, count):
+    cand = np.random.default_rng(8).normal(size=(m, 3))
+    out = merge_patches(cand, count)
+    assert out.shape == (count, 3)
+    assert len(np.unique(out, axis=0)) == count
+
+
+def test_merge_rejects_too_many():
+    with pytest.raises(ValueError, match=r"count must be in \[1, 10\], got 11"):
+        merge_patches(np.zeros((10, 3)), 11)

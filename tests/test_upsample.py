@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+
+from puup.errors import InputError
+from puup.model import Model
+from puup.upsample import plan_passes, upsample_points
+
+
+def sphere(n, seed=0):
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize(
+    "rate,iters,want",
+    [
+        (None, None, [(100, 400)]),
+        (4.0, None, [(100, 400)]),
+        (2.0, None, [(100, 200)]),  # one x4 pass, FPS to 2N
+        (2.5, None, [(100, 250)]),
+        (16.0, None, [(100, 400), (400, 1600)]),
+        (10.0, None, [(100, 400), (400, 1000)]),
+        (None, 2, [(100, 400), (400, 1600)]),
+        (4.0, 2, [(100, 400), (400, 400)]),
+        (1.0, None, [(100, 100)]),
+    ],
+)
+def test_plan_passes(rate, iters, want):
+    plans = plan_passes(100, 4, rate=rate, iters=iters)
+    assert [(p.n_in, p.n_out) for p in plans] == want
+
+
+def test_plan_rejects_rate_below_one():
+    with pytest.raises(InputError, match="--rate must be a number >= 1, got 0.5"):
+        plan_passes(100, 4, rate=0.5)
+
+
+def test_plan_rejects_too_few_iters():
+    with pytest.raises(InputError, match="--rate 20 needs 3 passes"):
+        plan_passes(100, 4, rate=20, iters=2)
+
+
+def test_plan_rejects_zero_iters():
+    with pytest.raises(InputError, match="--iters must be >= 1"):
+        plan_passes(100, 4, iters=0)
+
+
+@pytest.mark.parametrize("n,rate,iters,want", [(500, None, None, 2000), (333, 2.5, None, 832), (200, None, 2, 3200), (30, None, None, 120)])
+def test_upsample_exact_counts(tiny_model, n, rate, iters, want):
+    _, path = tiny_model
+    res = upsample_points(sphere(n), Model(path), rate=rate, iters=iters)
+    assert res.points.shape == (want, 3) and res.points.dtype == np.float64
+    assert np.isfinite(res.points).all()
+    assert len(res.passes) == (iters or 1)
+
+
+def test_upsample_outputs_stay_near_the_input(tiny_model):
+    # even untrained, outputs are mapped back into each patch's frame
+    _, path = tiny_model
+    pts = sphere(400) * 100 + 5000
+    res = upsample_points(pts, Model(path))
+    assert np.abs(res.points - 5000).max() < 100 * 3
+
+
+def test_upsample_same_seed_same_output(tiny_model):
+    _, path = tiny_model
+    a = upsample_points(sphere(300), Model(path), seed=3).points
+    b = upsample_points(sphere(300), Model(path), seed=3).points
+    assert np.array_equal(a, b)
+
+
+def test_upsample_rejects_too_few_points(tiny_model):
+    _, path = tiny_model
+    with pytest.raises(InputError, match="has 1 finite points; puup needs at least 16"):
+        upsample_points(sphere(1), Model(path))
+
+
+def test_upsample_rejects_coincident_points(tiny_model):
+    _, path = tiny_model
+    with pytest.raises(InputError, match="all points are at one location"):
+        upsample_points(np.ones((50, 3)), Model(path))

@@ -1,0 +1,816 @@
+"""Training data: geodesic surface patches cut from meshes, cached, and sampled into batches.
+
+The pipeline follows PU-Net (Yu et al., CVPR 2018, section 4.1):
+
+1. Each mesh is normalised: centred at its bounding-box centre and scaled so the farthest
+   vertex lies at distance 1 (it then fits the unit sphere about that centre; this is not
+   the minimal enclosing sphere). Patch radii below are in these units.
+2. Seeds are drawn uniformly by area on the surface. Around each seed a patch of geodesic
+   radius ``d`` (drawn per patch from ``PatchSettings.radii``) is grown.
+3. Geodesic distance is measured on a k-nearest-neighbour graph of a dense, uniform
+   surface sample (edge weight = Euclidean length), by Dijkstra from the seed, restricted
+   to the Euclidean ball of radius ``d`` (a path of length <= d never leaves that ball, so
+   the restriction is exact for the graph). Long triangle edges do not matter because the
+   sample is drawn from the triangles themselves, after splitting large triangles so that
+   the candidate region hugs the ball. Graph edges whose face normals turn by more than
+   ``max_normal_turn_deg`` are dropped, so the walk does not jump between the two sides
+   of a thin wall. Graph paths zig-zag, so the graph distance overestimates the true
+   geodesic by a few percent: balls come out slightly smaller than ``d``.
+4. The ground truth of a patch is ``gt_points`` points picked from the candidates inside
+   the ball by farthest point sampling (fpsample). FPS over a random dense candidate set
+   (about ``candidate_factor`` times more points than kept) is our Poisson-disk
+   approximation: every kept point is at least the final FPS spacing from all others.
+5. Each patch is normalised by itself (centroid to the origin, farthest point at radius 1)
+   and stored as float32 in ``<cache_dir>/patches-<hash>.npz``; the hash covers the file
+   names, their content (sha256) and every patch setting.
+
+At training time :class:`PatchSampler` draws a fresh ``1/rate`` subset of each gt patch
+as input, orders it by farthest point sampling (the model contract: the first ``k``
+input points are an FPS set of size ``k``), augments input and gt identically and
+re-normalises both by the input's centroid and farthest-point radius — the same
+normalisation ``puup`` applies to input patches at inference time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from puup.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+# --- patch building (every value here is part of the cache key via PatchSettings) ------
+# Ground-truth points per patch: 1024 for our fast recipe; the paper uses 4096.
+GT_POINTS = 1024
+# Patches per mesh when not scaled by area: PU-Net cuts 100 patches from each of its 40 meshes.
+PATCHES_PER_MESH = 100
+# Geodesic patch radii (normalised-mesh units, mesh in the unit sphere); one is drawn per patch so patches vary in scale.
+PATCH_RADII = (0.15, 0.2, 0.25, 0.3)
+# Dense candidates per kept gt point for a flat disk of the patch radius: 4 leaves FPS room to space points evenly.
+CANDIDATE_FACTOR = 4.0
+# Neighbours per node of the geodesic graph: 10 keeps the graph connected and the path overestimate at a few percent.
+GRAPH_NEIGHBOURS = 10
+# Largest turn (degrees) between face normals across a graph edge: 150 keeps sharp CAD edges, cuts thin-wall shortcuts.
+MAX_NORMAL_TURN_DEG = 150.0
+# Triangles are split until their longest edge is at most this fraction of the smallest radius, so candidate regions are tight.
+REFINE_EDGE_FRACTION = 0.25
+# When a ball holds fewer than gt_points candidates its radius is multiplied by this factor and the patch retried.
+RADIUS_GROWTH = 1.25
+# How many times a patch radius may grow before the patch is dropped.
+MAX_RADIUS_GROWTHS = 2
+# Seed of every random choice in patch building.
+PATCH_SEED = 0
+# fpsample bucket-FPS tree height for a few thousand to some 10^4 candidates (measured fastest here).
+PATCH_FPS_BUCKET_HEIGHT = 5
+
+# --- batch sampling ---------------------------------------------------------------------
+# Upsampling rate: an input patch has gt_points / RATE points.
+RATE = 4
+# Range of the random isotropic scale (a no-op after joint normalisation, kept for unnormalised use).
+SCALE_RANGE = (0.8, 1.2)
+# Largest random shift per axis, in gt-patch units (a no-op after joint normalisation, like the scale).
+SHIFT_MAX = 0.1
+# Gaussian jitter sigma on input points only, in gt-patch units (patch radius 1); 0 = none, as in the paper.
+JITTER_SIGMA = 0.0
+# Jitter is clipped at this many sigmas so no input point flies off the surface.
+JITTER_CLIP_SIGMAS = 3.0
+# Fraction of patches per batch whose input subset is drawn non-uniformly (0 = the paper's uniform subsets).
+NONUNIFORM_FRACTION = 0.0
+# Range of the Gaussian density bump's sigma for non-uniform subsets, in gt-patch units.
+BUMP_SIGMA_RANGE = (0.3, 0.8)
+# Relative density floor of a non-uniform subset, so no part of the patch is left empty.
+BUMP_FLOOR = 0.05
+# Seed of the deterministic validation inputs.
+VALIDATION_SEED = 0
+# Smallest patch radius treated as non-degenerate when normalising.
+MIN_RADIUS = 1e-12
+
+# Bump when the cache layout or the patch algorithm changes, so old caches are not reused.
+PATCH_CACHE_VERSION = 1
+MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl")
+
+
+@dataclass(frozen=True)
+class PatchSettings:
+    """Everything that decides which patches a mesh folder yields (all of it is hashed into the cache key).
+
+    ``patches_per_area``: when set, a mesh yields ``max(1, round(patches_per_area * area))``
+    patches, area measured after normalisation to the unit sphere; otherwise
+    ``patches_per_mesh`` each.
+    """
+
+    gt_points: int = GT_POINTS
+    patches_per_mesh: int = PATCHES_PER_MESH
+    patches_per_area: float | None = None
+    radii: tuple[float, ...] = PATCH_RADII
+    candidate_factor: float = CANDIDATE_FACTOR
+    graph_neighbours: int = GRAPH_NEIGHBOURS
+    max_normal_turn_deg: float = MAX_NORMAL_TURN_DEG
+    refine_edge_fraction: float = REFINE_EDGE_FRACTION
+    radius_growth: float = RADIUS_GROWTH
+    max_radius_growths: int = MAX_RADIUS_GROWTHS
+    seed: int = PATCH_SEED
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "radii", tuple(float(r) for r in self.radii))
+        if not isinstance(self.gt_points, int) or self.gt_points < 2:
+            raise ValueError(f"gt_points must be an integer >= 2, got {self.gt_points!r}")
+        if not isinstance(self.patches_per_mesh, int) or self.patches_per_mesh < 1:
+            raise ValueError(f"patches_per_mesh must be an integer >= 1, got {self.patches_per_mesh!r}")
+        if self.patches_per_area is not None and not self.patches_per_area > 0:
+            raise ValueError(f"patches_per_area must be > 0 or None, got {self.patches_per_area!r}")
+        if not self.radii or not all(0 < r <= 2 for r in self.radii):
+            raise ValueError(f"radii must be a non-empty tuple of values in (0, 2], got {self.radii!r}")
+        if not self.candidate_factor >= 1:
+            raise ValueError(f"candidate_factor must be >= 1, got {self.candidate_factor!r}")
+        if not isinstance(self.graph_neighbours, int) or self.graph_neighbours < 2:
+            raise ValueError(f"graph_neighbours must be an integer >= 2, got {self.graph_neighbours!r}")
+        if not 0 < self.max_normal_turn_deg <= 180:
+            raise ValueError(f"max_normal_turn_deg must be in (0, 180], got {self.max_normal_turn_deg!r}")
+        if not 0 < self.refine_edge_fraction <= 1:
+            raise ValueError(f"refine_edge_fraction must be in (0, 1], got {self.refine_edge_fraction!r}")
+        if not self.radius_growth > 1:
+            raise ValueError(f"radius_growth must be > 1, got {self.radius_growth!r}")
+        if not isinstance(self.max_radius_growths, int) or self.max_radius_growths < 0:
+            raise ValueError(f"max_radius_growths must be an integer >= 0, got {self.max_radius_growths!r}")
+
+    def to_json(self) -> str:
+        """The settings as canonical JSON (sorted keys), as hashed into the cache key."""
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+class SkippedFile(NamedTuple):
+    """A mesh file that yielded no patches: ``path`` and a one-line ``reason``."""
+
+    path: Path
+    reason: str
+
+
+class PatchSet(NamedTuple):
+    """Ground-truth patches of a mesh folder.
+
+    ``patches: (P, gt_points, 3) float32``, each normalised by itself (centroid at the
+    origin, farthest point at radius 1); ``mesh_index: (P,) int64`` indices into
+    ``mesh_names``; ``radius: (P,) float32`` the geodesic radius used (normalised-mesh
+    units, after any growth); ``skipped``: files that gave no patches and why;
+    ``cache_path``: the ``.npz`` file (None when not cached); ``from_cache``: whether it
+    was loaded rather than built.
+    """
+
+    patches: np.ndarray
+    mesh_index: np.ndarray
+    radius: np.ndarray
+    mesh_names: tuple[str, ...]
+    skipped: tuple[SkippedFile, ...]
+    cache_path: Path | None
+    from_cache: bool
+
+
+class NormalizedMesh(NamedTuple):
+    """``vertices: (V, 3) float64`` normalised; ``centre: (3,) float64`` and ``scale: float`` with ``vertices = (orig - centre) / scale``."""
+
+    vertices: np.ndarray
+    centre: np.ndarray
+    scale: float
+
+
+class SurfaceSample(NamedTuple):
+    """``points: (N, 3) float64`` on the surface; ``face_index: (N,) int64`` the triangle each lies on."""
+
+    points: np.ndarray
+    face_index: np.ndarray
+
+
+class GeodesicBall(NamedTuple):
+    """``index: (K,) int64`` indices of the points within the geodesic radius; ``distance: (K,) float64`` their graph distances."""
+
+    index: np.ndarray
+    distance: np.ndarray
+
+
+class Batch(NamedTuple):
+    """``inputs: (B, n_in, 3) float32`` FPS-ordered; ``gts: (B, gt_points, 3) float32``; both normalised by the input's centroid and radius."""
+
+    inputs: np.ndarray
+    gts: np.ndarray
+
+
+class NormalizedPair(NamedTuple):
+    """Jointly normalised ``inputs (B, n, 3)``, ``gts (B, m, 3)``; ``centroid: (B, 1, 3)`` and ``radius: (B, 1, 1)`` of the inputs, float64."""
+
+    inputs: np.ndarray
+    gts: np.ndarray
+    centroid: np.ndarray
+    radius: np.ndarray
+
+
+# --- geometry -----------------------------------------------------------------------------
+
+
+def _check_points(name: str, points: np.ndarray) -> None:
+    if not isinstance(points, np.ndarray):
+        raise TypeError(f"{name} must be a numpy array, got {type(points).__name__}")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
+
+
+def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
+    _check_points("vertices", vertices)
+    if not isinstance(faces, np.ndarray) or faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must be an array of shape (F, 3), got {getattr(faces, 'shape', type(faces))}")
+    if len(faces) == 0:
+        raise ValueError("faces is empty; a mesh needs at least one triangle")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(f"faces index outside [0, {len(vertices)}): min {faces.min()}, max {faces.max()}")
+
+
+def normalize_mesh(vertices: np.ndarray) -> NormalizedMesh:
+    """Centre vertices at their bounding-box centre and scale the farthest vertex to distance 1.
+
+    ``vertices: (V, 3)`` any float dtype, converted to float64. Raises ValueError when all
+    vertices coincide.
+    """
+    _check_points("vertices", vertices)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    centre = (vertices.max(axis=0) + vertices.min(axis=0)) / 2
+    scale = float(np.linalg.norm(vertices - centre, axis=1).max())
+    if not scale > MIN_RADIUS:
+        raise ValueError(f"mesh is degenerate: all {len(vertices)} vertices coincide")
+    return NormalizedMesh((vertices - centre) / scale, centre, scale)
+
+
+def _triangle_areas(corners: np.ndarray) -> np.ndarray:
+    """``corners: (T, 3, 3)`` → ``(T,) float64`` areas."""
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    return 0.5 * np.linalg.norm(cross, axis=1)
+
+
+def _sample_in_triangles(corners: np.ndarray, cumulative_area: np.ndarray, n: int, rng: np.random.Generator):
+    """Area-uniform samples in a triangle soup: ``corners (T, 3, 3)``, ``cumulative_area (T,)`` → points (n, 3), triangle (n,)."""
+    tri = np.searchsorted(cumulative_area, rng.random(n) * cumulative_area[-1], side="right")
+    tri = np.minimum(tri, len(corners) - 1)
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a = corners[tri, 0]
+    points = a + u[:, None] * (corners[tri, 1] - a) + v[:, None] * (corners[tri, 2] - a)
+    return points, tri.astype(np.int64)
+
+
+def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, n: int, *, rng: np.random.Generator) -> SurfaceSample:
+    """Draw ``n`` points uniformly by area on a triangle mesh.
+
+    ``vertices: (V, 3)`` float (converted to float64), ``faces: (F, 3)`` integer indices.
+    Returns points ``(n, 3) float64`` and the ``(n,) int64`` face each lies on.
+    """
+    _check_mesh(vertices, faces)
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    corners = np.asarray(vertices, dtype=np.float64)[faces]
+    cumulative = np.cumsum(_triangle_areas(corners))
+    if not cumulative[-1] > 0:
+        raise ValueError("mesh has zero surface area")
+    points, tri = _sample_in_triangles(corners, cumulative, int(n), rng)
+    return SurfaceSample(points, tri)
+
+
+def _face_normals(corners: np.ndarray) -> np.ndarray:
+    """``corners (T, 3, 3)`` → unit normals ``(T, 3) float64`` (zero for degenerate triangles)."""
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    norm = np.linalg.norm(cross, axis=1, keepdims=True)
+    return np.divide(cross, norm, out=np.zeros_like(cross), where=norm > 0)
+
+
+def has_consistent_winding(faces: np.ndarray) -> bool:
+    """True when no directed edge is used twice, i.e. neighbouring faces are wound the same way.
+
+    ``faces: (F, 3)`` integer indices. Face normals are only comparable across a mesh
+    whose winding is consistent, so the thin-wall normal test is used only then.
+    """
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    keys = edges[:, 0] * (int(faces.max()) + 1) + edges[:, 1]
+    return len(np.unique(keys)) == len(keys)
+
+
+def refine_triangles(corners: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bisect triangles at the midpoint of their longest edge until every edge is at most ``max_edge``.
+
+    ``corners: (T, 3, 3) float64``. Returns the refined soup ``(T', 3, 3) float64`` and
+    ``parent: (T',) int64`` the input triangle each came from. Longest-edge bisection
+    keeps long, thin triangles from multiplying (a 1-to-4 split would). The result is a
+    soup (it may have T-junctions), which is all area sampling needs.
+    """
+    if not max_edge > 0:
+        raise ValueError(f"max_edge must be > 0, got {max_edge!r}")
+    parent = np.arange(len(corners), dtype=np.int64)
+    done_corners, done_parent = [], []
+    while len(corners):
+        edges = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2)  # edge j runs from corner j to j+1
+        longest = edges.argmax(axis=1)
+        long = edges[np.arange(len(edges)), longest] > max_edge
+        done_corners.append(corners[~long])
+        done_parent.append(parent[~long])
+        # Rotate each long triangle so its longest edge runs a -> b, then split it at that edge's midpoint.
+        roll = (longest[long][:, None] + np.arange(3)) % 3
+        a, b, c = np.moveaxis(np.take_along_axis(corners[long], roll[:, :, None], axis=1), 1, 0)
+        mid = (a + b) / 2
+        corners = np.concatenate([np.stack((a, mid, c), axis=1), np.stack((mid, b, c), axis=1)])
+        parent = np.tile(parent[long], 2)
+    return np.concatenate(done_corners), np.concatenate(done_parent)
+
+
+def find_geodesic_ball(
+    points: np.ndarray,
+    radius: float,
+    *,
+    normals: np.ndarray | None = None,
+    neighbours: int = GRAPH_NEIGHBOURS,
+    max_normal_turn_deg: float = MAX_NORMAL_TURN_DEG,
+    source: int = 0,
+) -> GeodesicBall:
+    """Points within graph-geodesic ``radius`` of ``points[source]`` on a kNN graph.
+
+    ``points: (N, 3)`` float, a dense surface sample (converted to float64); ``normals:
+    (N, 3)`` unit face normals or None. The graph links each point to its ``neighbours``
+    nearest points, weighted by Euclidean length (not squared); with normals, links whose
+    normals turn by more than ``max_normal_turn_deg`` are dropped. Distances are exact
+    Dijkstra distances on that graph, so they are >= the Euclidean distance.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+    from scipy.spatial import cKDTree
+
+    _check_points("points", points)
+    if normals is not None and normals.shape != points.shape:
+        raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
+    if not 0 <= source < len(points):
+        raise ValueError(f"source must index points (0..{len(points) - 1}), got {source}")
+    points = np.asarray(points, dtype=np.float64)
+    k = min(neighbours, len(points) - 1)
+    if k < 1:
+        return GeodesicBall(np.array([source], dtype=np.int64), np.zeros(1))
+    dist, nbr = cKDTree(points).query(points, k=k + 1)
+    rows = np.repeat(np.arange(len(points)), k)
+    cols, weight = nbr[:, 1:].ravel(), dist[:, 1:].ravel()
+    keep = np.isfinite(weight)
+    if normals is not None:
+        keep &= np.einsum("ij,ij->i", normals[rows], normals[cols]) >= math.cos(math.radians(max_normal_turn_deg))
+    # Coincident points give zero-weight edges, which csgraph reads as "no edge"; keep them tiny instead.
+    weight = np.maximum(weight[keep], 1e-15)
+    graph = csr_matrix((weight, (rows[keep], cols[keep])), shape=(len(points), len(points)))
+    geodesic = dijkstra(graph, directed=False, indices=source, limit=radius)
+    inside = np.flatnonzero(geodesic <= radius)
+    return GeodesicBall(inside.astype(np.int64), geodesic[inside])
+
+
+def sample_farthest_points(points: np.ndarray, n: int, *, start: int = 0, bucket_height: int | None = None) -> np.ndarray:
+    """Farthest point sampling: ``(n,) int64`` indices into ``points (N, 3)``, in selection order from ``start``.
+
+    Points are converted to float32 for fpsample. With ``bucket_height`` the bucket
+    (kd-line) variant is used, which is faster for large N and gives the same kind of set.
+    """
+    import fpsample
+
+    _check_points("points", points)
+    if not 1 <= n <= len(points):
+        raise ValueError(f"n must be in [1, {len(points)}], got {n}")
+    pts = np.ascontiguousarray(points, dtype=np.float32)
+    if bucket_height is None:
+        idx = fpsample.fps_sampling(pts, n, start_idx=start)
+    else:
+        idx = fpsample.bucket_fps_kdline_sampling(pts, n, h=bucket_height, start_idx=start)
+    return np.asarray(idx, dtype=np.int64)
+
+
+def normalize_points(points: np.ndarray) -> np.ndarray:
+    """``points (N, 3)`` → float64 copy with centroid at the origin and farthest point at radius 1."""
+    _check_points("points", points)
+    points = np.asarray(points, dtype=np.float64)
+    centred = points - points.mean(axis=0)
+    radius = np.linalg.norm(centred, axis=1).max()
+    if not radius > MIN_RADIUS:
+        raise ValueError(f"points are degenerate: all {len(points)} coincide")
+    return centred / radius
+
+
+# --- patch building -------------------------------------------------------------------------
+
+
+class _PreparedMesh(NamedTuple):
+    corners: np.ndarray  # (T, 3, 3) float64 refined soup, normalised mesh
+    normals: np.ndarray | None  # (T, 3) float64 unit normals, or None when winding is inconsistent
+    cumulative_area: np.ndarray  # (T,) float64
+    centroids_tree: object  # cKDTree over the (T, 3) soup centroids
+    max_corner_distance: float  # largest centroid-to-corner distance in the soup
+    area: float
+
+
+def _prepare_mesh(vertices: np.ndarray, faces: np.ndarray, settings: PatchSettings) -> _PreparedMesh:
+    from scipy.spatial import cKDTree
+
+    _check_mesh(vertices, faces)
+    normalized = normalize_mesh(vertices)
+    corners = normalized.vertices[faces]
+    areas = _triangle_areas(corners)
+    if not areas.sum() > 0:
+        raise ValueError("mesh has zero surface area")
+    corners, corners_normals = corners[areas > 0], _face_normals(corners[areas > 0])
+    corners, parent = refine_triangles(corners, settings.refine_edge_fraction * min(settings.radii))
+    normals = corners_normals[parent] if has_consistent_winding(faces) else None
+    if normals is None:
+        logger.info("mesh winding is inconsistent; geodesic graph will not test normals")
+    centroids = corners.mean(axis=1)
+    reach = float(np.linalg.norm(corners - centroids[:, None], axis=2).max())
+    cumulative = np.cumsum(_triangle_areas(corners))
+    return _PreparedMesh(corners, normals, cumulative, cKDTree(centroids), reach, float(cumulative[-1]))
+
+
+def _extract_patch(mesh: _PreparedMesh, seed: np.ndarray, seed_tri: int, radius: float, settings, rng):
+    """One patch around ``seed``: (gt_points, 3) float64 in mesh units, or None when the ball is too small."""
+    near = np.asarray(mesh.centroids_tree.query_ball_point(seed, radius + mesh.max_corner_distance), dtype=np.int64)
+    near = np.union1d(near, [seed_tri])
+    corners = mesh.corners[near]
+    cumulative = np.cumsum(_triangle_areas(corners))
+    density = settings.candidate_factor * settings.gt_points / (math.pi * radius**2)
+    n_raw = max(int(math.ceil(density * cumulative[-1])), settings.gt_points)
+    points, tri = _sample_in_triangles(corners, cumulative, n_raw, rng)
+    keep = np.linalg.norm(points - seed, axis=1) <= radius
+    points = np.concatenate([seed[None], points[keep]])
+    if len(points) <= settings.gt_points:
+        return None
+    normals = None
+    if mesh.normals is not None:
+        normals = np.concatenate([mesh.normals[[seed_tri]], mesh.normals[near[tri[keep]]]])
+    ball = find_geodesic_ball(
+        points,
+        radius,
+        normals=normals,
+        neighbours=settings.graph_neighbours,
+        max_normal_turn_deg=settings.max_normal_turn_deg,
+        source=0,
+    )
+    if len(ball.index) < settings.gt_points:
+        return None
+    candidates = points[ball.index]  # ball.index is sorted, so the seed stays first
+    picked = sample_farthest_points(candidates, settings.gt_points, start=0, bucket_height=PATCH_FPS_BUCKET_HEIGHT)
+    return candidates[picked]
+
+
+def build_mesh_patches(
+    vertices: np.ndarray, faces: np.ndarray, settings: PatchSettings = PatchSettings(), *, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut geodesic patches from one mesh (see the module docstring for the method).
+
+    ``vertices: (V, 3)`` float (converted to float64), ``faces: (F, 3)`` integer indices.
+    Returns ``patches: (P, gt_points, 3) float32``, each normalised by itself, and
+    ``radius: (P,) float32`` the geodesic radius each was grown to (normalised-mesh
+    units). P may be less than asked (down to 0) where balls stay too small even after
+    growing, e.g. on tiny disconnected parts.
+    """
+    mesh = _prepare_mesh(vertices, faces, settings)
+    if settings.patches_per_area is not None:
+        count = max(1, round(settings.patches_per_area * mesh.area))
+    else:
+        count = settings.patches_per_mesh
+    seeds, seed_tris = _sample_in_triangles(mesh.corners, mesh.cumulative_area, count, rng)
+    radii = rng.choice(np.asarray(settings.radii), size=count)
+    patches, used = [], []
+    for seed, seed_tri, radius in zip(seeds, seed_tris, radii):
+        for _ in range(settings.max_radius_growths + 1):
+            patch = _extract_patch(mesh, seed, int(seed_tri), float(radius), settings, rng)
+            if patch is not None:
+                patches.append(normalize_points(patch).astype(np.float32))
+                used.append(radius)
+                break
+            radius *= settings.radius_growth
+    if len(patches) < count:
+        logger.info("%d of %d patches dropped: too few surface points within the radius", count - len(patches), count)
+    if not patches:
+        return np.zeros((0, settings.gt_points, 3), np.float32), np.zeros(0, np.float32)
+    return np.stack(patches), np.asarray(used, dtype=np.float32)
+
+
+def _list_mesh_files(mesh_dir: Path) -> list[Path]:
+    if not mesh_dir.is_dir():
+        raise InputError(f"mesh folder {mesh_dir} does not exist; give a folder of OFF/OBJ/PLY/STL meshes")
+    files = sorted(p for p in mesh_dir.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise InputError(f"mesh folder {mesh_dir} has no {'/'.join(MESH_SUFFIXES)} files")
+    return files
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def patch_cache_key(files: list[Path], settings: PatchSettings, *, digests: list[str] | None = None) -> str:
+    """sha256 hex digest over the cache version, the settings and each file's name and content sha256.
+
+    ``digests``: the files' content sha256 hex digests when already computed.
+    """
+    if digests is None:
+        digests = [_file_digest(p) for p in files]
+    record = {
+        "version": PATCH_CACHE_VERSION,
+        "settings": json.loads(settings.to_json()),
+        "files": [[p.name, d] for p, d in zip(files, digests)],
+    }
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+
+def _mesh_rng(settings: PatchSettings, digest: str) -> np.random.Generator:
+    # Seeded by the mesh's own content, so its patches do not depend on the other files in the folder.
+    return np.random.default_rng([settings.seed, int(digest[:16], 16)])
+
+
+def _load_cache(path: Path) -> PatchSet:
+    with np.load(path, allow_pickle=False) as data:
+        skipped = tuple(SkippedFile(Path(p), r) for p, r in zip(data["skipped_paths"], data["skipped_reasons"]))
+        return PatchSet(
+            data["patches"],
+            data["mesh_index"],
+            data["radius"],
+            tuple(str(n) for n in data["mesh_names"]),
+            skipped,
+            path,
+            True,
+        )
+
+
+def _save_cache(path: Path, result: PatchSet, settings: PatchSettings) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(
+            tmp,
+            patches=result.patches,
+            mesh_index=result.mesh_index,
+            radius=result.radius,
+            mesh_names=np.array(result.mesh_names, dtype=str),
+            skipped_paths=np.array([str(s.path) for s in result.skipped], dtype=str),
+            skipped_reasons=np.array([s.reason for s in result.skipped], dtype=str),
+            settings=np.array(settings.to_json()),
+        )
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def build_patches(
+    mesh_dir: str | Path,
+    settings: PatchSettings = PatchSettings(),
+    *,
+    cache_dir: str | Path | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> PatchSet:
+    """Cut geodesic ground-truth patches from every mesh in ``mesh_dir``, or load them from the cache.
+
+    Files ending in .off/.obj/.ply/.stl (any case) directly in ``mesh_dir`` are used, in
+    name order; others are ignored. A file that cannot be read, or yields no patch, is
+    skipped, logged and listed in ``PatchSet.skipped``. With ``cache_dir`` the result is
+    stored as ``<cache_dir>/patches-<key>.npz`` (key: :func:`patch_cache_key`) and loaded
+    from there when the same files and settings come again. ``progress(done, total,
+    name)`` is called after each mesh. Raises InputError when the folder has no mesh
+    files or none of them gives a patch.
+    """
+    from puup.io import read_mesh
+
+    mesh_dir = Path(mesh_dir)
+    files = _list_mesh_files(mesh_dir)
+    digests = [_file_digest(p) for p in files]
+    cache_path = None
+    if cache_dir is not None:
+        key = patch_cache_key(files, settings, digests=digests)
+        cache_path = Path(cache_dir) / f"patches-{key[:20]}.npz"
+        if cache_path.is_file():
+            logger.info("loading %s", cache_path)
+            return _load_cache(cache_path)
+
+    patches, mesh_index, radius, names, skipped = [], [], [], [], []
+    for i, (path, digest) in enumerate(zip(files, digests)):
+        try:
+            mesh = read_mesh(path)
+            mesh_patches, mesh_radius = build_mesh_patches(
+                mesh.vertices, mesh.faces, settings, rng=_mesh_rng(settings, digest)
+            )
+            if len(mesh_patches) == 0:
+                raise InputError(f"mesh file {path} gave no patch of {settings.gt_points} points; it is too small")
+        except (InputError, ValueError) as exc:
+            logger.warning("skipping %s: %s", path, exc)
+            skipped.append(SkippedFile(path, str(exc)))
+        else:
+            patches.append(mesh_patches)
+            radius.append(mesh_radius)
+            mesh_index.append(np.full(len(mesh_patches), len(names), dtype=np.int64))
+            names.append(path.name)
+            logger.debug("%s: %d patches", path.name, len(mesh_patches))
+        if progress is not None:
+            progress(i + 1, len(files), path.name)
+    if not patches:
+        raise InputError(f"no mesh in {mesh_dir} gave a patch; {len(skipped)} skipped, see the log")
+    result = PatchSet(
+        np.concatenate(patches),
+        np.concatenate(mesh_index),
+        np.concatenate(radius),
+        tuple(names),
+        tuple(skipped),
+        cache_path,
+        False,
+    )
+    if cache_path is not None:
+        _save_cache(cache_path, result, settings)
+        logger.info("wrote %s (%d patches)", cache_path, len(result.patches))
+    return result
+
+
+# --- batches ------------------------------------------------------------------------------------
+
+
+def normalize_patch_pair(inputs: np.ndarray, gts: np.ndarray) -> NormalizedPair:
+    """Normalise input and gt patches jointly by the inputs' centroid and farthest-point radius.
+
+    ``inputs: (B, n, 3)``, ``gts: (B, m, 3)`` float (computed in float64). This is the
+    normalisation ``puup`` applies to each input patch at inference, so training sees
+    the same frame. Returns float64 arrays plus ``centroid (B, 1, 3)`` and ``radius (B, 1, 1)``
+    to undo it (``x * radius + centroid``).
+    """
+    for name, arr in (("inputs", inputs), ("gts", gts)):
+        if not isinstance(arr, np.ndarray) or arr.ndim != 3 or arr.shape[2] != 3:
+            raise ValueError(f"{name} must have shape (B, N, 3), got {getattr(arr, 'shape', type(arr))}")
+    if inputs.shape[0] != gts.shape[0]:
+        raise ValueError(f"inputs and gts must have the same batch size, got {inputs.shape[0]} and {gts.shape[0]}")
+    inputs = np.asarray(inputs, dtype=np.float64)
+    gts = np.asarray(gts, dtype=np.float64)
+    centroid = inputs.mean(axis=1, keepdims=True)
+    radius = np.linalg.norm(inputs - centroid, axis=2).max(axis=1)[:, None, None]
+    if not np.all(radius > MIN_RADIUS):
+        raise ValueError("an input patch is degenerate: all its points coincide")
+    return NormalizedPair((inputs - centroid) / radius, (gts - centroid) / radius, centroid, radius)
+
+
+def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``(n, 3, 3) float64`` rotation matrices uniform on SO(3) (from normalised Gaussian quaternions)."""
+    q = rng.standard_normal((n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+        ],
+        axis=1,
+    )
+
+
+def input_subset_keys(
+    points: np.ndarray, rng: np.random.Generator, *, bump: bool = False, sigma_range=BUMP_SIGMA_RANGE, floor=BUMP_FLOOR
+) -> np.ndarray:
+    """Random keys whose descending order is a weighted draw without replacement of ``points (N, 3)``.
+
+    Gumbel top-k: key = log(weight) + Gumbel noise, so the first n points by key are a
+    sample of n points drawn one by one with probability proportional to weight. With
+    ``bump=False`` all weights are equal (a uniform random subset); with ``bump=True`` the
+    weight is ``max(exp(-|x - c|^2 / (2 s^2)), floor)`` for a random centre ``c`` among the
+    points and ``s`` uniform in ``sigma_range`` (units of the points). Returns ``(N,) float64``.
+    """
+    keys = rng.gumbel(size=len(points))
+    if bump:
+        centre = points[rng.integers(len(points))]
+        sigma = rng.uniform(*sigma_range)
+        log_weight = -np.sum((points - centre) ** 2, axis=1) / (2 * sigma**2)
+        keys += np.maximum(log_weight, math.log(floor))
+    return keys
+
+
+@dataclass(frozen=True)
+class SamplerSettings:
+    """How :class:`PatchSampler` turns gt patches into (input, gt) pairs."""
+
+    rate: int = RATE
+    rotate: bool = True
+    scale_range: tuple[float, float] = SCALE_RANGE
+    shift_max: float = SHIFT_MAX
+    jitter_sigma: float = JITTER_SIGMA
+    jitter_clip_sigmas: float = JITTER_CLIP_SIGMAS
+    nonuniform_fraction: float = NONUNIFORM_FRACTION
+    bump_sigma_range: tuple[float, float] = BUMP_SIGMA_RANGE
+    bump_floor: float = BUMP_FLOOR
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.rate, int) or self.rate < 1:
+            raise ValueError(f"rate must be an integer >= 1, got {self.rate!r}")
+        lo, hi = self.scale_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"scale_range must satisfy 0 < low <= high, got {self.scale_range!r}")
+        if self.shift_max < 0 or self.jitter_sigma < 0 or self.jitter_clip_sigmas <= 0:
+            raise ValueError(
+                "shift_max and jitter_sigma must be >= 0 and jitter_clip_sigmas > 0, got "
+                f"{self.shift_max!r}, {self.jitter_sigma!r}, {self.jitter_clip_sigmas!r}"
+            )
+        if not 0 <= self.nonuniform_fraction <= 1:
+            raise ValueError(f"nonuniform_fraction must be in [0, 1], got {self.nonuniform_fraction!r}")
+        if not 0 < self.bump_sigma_range[0] <= self.bump_sigma_range[1]:
+            raise ValueError(f"bump_sigma_range must satisfy 0 < low <= high, got {self.bump_sigma_range!r}")
+        if not 0 < self.bump_floor <= 1:
+            raise ValueError(f"bump_floor must be in (0, 1], got {self.bump_floor!r}")
+
+
+class PatchSampler:
+    """Draws training and validation batches from gt patches; numpy only, no torch.
+
+    ``patches: (P, gt_points, 3)`` float (kept as float32), e.g. ``PatchSet.patches``;
+    ``gt_points`` must be divisible by ``settings.rate``. Inputs have
+    ``n_in = gt_points // rate`` points.
+    """
+
+    def __init__(self, patches: np.ndarray, settings: SamplerSettings = SamplerSettings()):
+        if not isinstance(patches, np.ndarray) or patches.ndim != 3 or patches.shape[2] != 3:
+            raise ValueError(f"patches must have shape (P, N, 3), got {getattr(patches, 'shape', type(patches))}")
+        if len(patches) == 0:
+            raise ValueError("patches is empty; build patches from at least one mesh first")
+        if patches.shape[1] % settings.rate:
+            raise ValueError(f"gt points per patch ({patches.shape[1]}) must be divisible by rate {settings.rate}")
+        self.patches = np.ascontiguousarray(patches, dtype=np.float32)
+        self.settings = settings
+        self.n_in = patches.shape[1] // settings.rate
+
+    def __len__(self) -> int:
+        return len(self.patches)
+
+    def _inputs_from_keys(self, gts: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """First n_in points of each patch by descending key, reordered by FPS from the first: (B, n_in, 3)."""
+        order = np.argsort(-keys, axis=1, kind="stable")[:, : self.n_in]
+        subsets = np.take_along_axis(gts, order[:, :, None], axis=1)
+        for b in range(len(subsets)):
+            subsets[b] = subsets[b][sample_farthest_points(subsets[b], self.n_in, start=0)]
+        return subsets
+
+    def sample_batch(self, rng: np.random.Generator, batch_size: int) -> Batch:
+        """A random, augmented training batch; the same ``rng`` state gives the same batch bit for bit.
+
+        Patches are drawn without replacement (with replacement when ``batch_size`` > P).
+        Per patch: a random ``n_in`` subset (non-uniform for a ``nonuniform_fraction`` of
+        patches), FPS-ordered from its first point; then one random rotation (uniform on
+        SO(3)), scale and shift applied to input and gt alike; Gaussian jitter on the input
+        only; finally joint normalisation by the input's centroid and radius.
+        """
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        s = self.settings
+        index = rng.choice(len(self.patches), size=batch_size, replace=batch_size > len(self.patches))
+        gts = self.patches[index]
+        bump = rng.random(batch_size) < s.nonuniform_fraction
+        keys = np.stack(
+            [
+                input_subset_keys(g, rng, bump=bool(m), sigma_range=s.bump_sigma_range, floor=s.bump_floor)
+                for g, m in zip(gts, bump)
+            ]
+        )
+        inputs = self._inputs_from_keys(gts, keys).astype(np.float64)
+        gts = gts.astype(np.float64)
+        if s.rotate:
+            rot = random_rotations(rng, batch_size)
+            inputs, gts = inputs @ rot.transpose(0, 2, 1), gts @ rot.transpose(0, 2, 1)
+        scale = rng.uniform(*s.scale_range, size=(batch_size, 1, 1))
+        shift = rng.uniform(-s.shift_max, s.shift_max, size=(batch_size, 1, 3))
+        inputs, gts = inputs * scale + shift, gts * scale + shift
+        if s.jitter_sigma > 0:
+            clip = s.jitter_clip_sigmas * s.jitter_sigma
+            inputs = inputs + np.clip(rng.normal(0, s.jitter_sigma, inputs.shape), -clip, clip)
+        pair = normalize_patch_pair(inputs, gts)
+        return Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))
+
+    def validation_batches(self, batch_size: int, *, seed: int = VALIDATION_SEED) -> Iterator[Batch]:
+        """Every patch once, in order, without augmentation: deterministic for a given ``seed``.
+
+        Patch i's input is the uniform subset drawn by ``default_rng([seed, i])``, so it
+        does not depend on ``batch_size``; the last batch may be smaller.
+        """
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        for start in range(0, len(self.patches), batch_size):
+            gts = self.patches[start : start + batch_size]
+            keys = np.stack(
+                [input_subset_keys(g, np.random.default_rng([seed, start + i])) for i, g in enumerate(gts)]
+            )
+            pair = normalize_patch_pair(self._inputs_from_keys(gts, keys), gts)
+            yield Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))

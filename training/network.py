@@ -1,0 +1,121 @@
+"""PU-Net (Yu et al., CVPR 2018): hierarchical feature learning, multi-level feature
+aggregation, feature expansion and coordinate reconstruction.
+
+Input contract: ``xyz: (B, N, 3) float32``, each patch normalised to the unit sphere and
+ordered by farthest point sampling, so the first N / d points are the FPS set of size
+N / d that set-abstraction level with divisor d uses as centroids.
+Output: ``(B, r * N, 3) float32`` in the same normalised frame; output row ``j * N + i``
+comes from expansion branch j applied to input point i.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from training.config import NetworkConfig
+from training.ops import ball_query, group_points, three_interpolate
+
+
+def _he_init(layer: nn.Linear) -> nn.Linear:
+    """He (Kaiming) init for ReLU layers: default init gives near-constant outputs."""
+    nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def _mlp(widths: list[int]) -> nn.Sequential:
+    """Shared 1x1 convolutions (channels-last Linear layers), each followed by ReLU."""
+    layers: list[nn.Module] = []
+    for cin, cout in zip(widths[:-1], widths[1:]):
+        layers += [_he_init(nn.Linear(cin, cout)), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+class SetAbstraction(nn.Module):
+    """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool."""
+
+    def __init__(self, num_centroids: int, radius: float, nsample: int, in_channels: int, widths: tuple[int, ...]):
+        super().__init__()
+        self.num_centroids = num_centroids
+        self.radius = radius
+        self.nsample = nsample
+        self.mlp = _mlp([in_channels + 3, *widths])
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """xyz: (B, N, 3), features: (B, N, C) or None -> (B, S, 3) centroids, (B, S, C') features."""
+        centroids = xyz[:, : self.num_centroids]
+        idx = ball_query(xyz, centroids, self.radius, self.nsample)
+        grouped = group_points(xyz, features, centroids, idx)
+        return centroids, self.mlp(grouped).amax(dim=2)
+
+
+class PUNet(nn.Module):
+    """PU-Net with the sizes of `config`; about 0.81 M parameters at the paper's sizes."""
+
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        self.config = config
+        levels = []
+        in_channels = 0
+        for n, radius, k, widths in zip(config.level_points, config.radii, config.nsample, config.mlps):
+            levels.append(SetAbstraction(n, radius, k, in_channels, widths))
+            in_channels = widths[-1]
+        self.levels = nn.ModuleList(levels)
+        c = config.feature_channels
+        # Levels 2..L: a 1x1 conv to C channels. It is applied before interpolating, which
+        # is exact: the weights sum to one, so conv and weighted average commute, and the
+        # ReLU follows the interpolation. Level 1 already has a feature per point.
+        self.reducers = nn.ModuleList(_he_init(nn.Linear(w[-1], c)) for w in config.mlps[1:])
+        if config.mlps[0][-1] != c:
+            raise ValueError(f"level 1 must output feature_channels={c} channels, got {config.mlps[0][-1]}")
+        concat = c * len(config.mlps) + 3
+        r = config.rate
+        e1, e2 = config.expansion
+        # r separate branches of two 1x1 convs; the first layers of all branches are one
+        # Linear (same parameters), the second a batched matmul over branches.
+        self.expand1 = _he_init(nn.Linear(concat, r * e1))
+        w2 = torch.empty(r, e1, e2)
+        for j in range(r):
+            nn.init.kaiming_normal_(w2[j].T, nonlinearity="relu")
+        self.expand2_weight = nn.Parameter(w2)
+        self.expand2_bias = nn.Parameter(torch.zeros(r, 1, e2))
+        recon = [e2, *config.reconstruction]
+        layers: list[nn.Module] = []
+        for i, (cin, cout) in enumerate(zip(recon[:-1], recon[1:])):
+            layer = _he_init(nn.Linear(cin, cout))
+            layers.append(layer)
+            if i < len(recon) - 2:
+                layers.append(nn.ReLU())
+        if config.residual:
+            # start close to "copy the input" so early steps refine rather than search
+            nn.init.normal_(layers[-1].weight, std=1e-3)
+        self.reconstruct = nn.Sequential(*layers)
+
+    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
+        """xyz: (B, N, 3) FPS-ordered unit-sphere patches -> (B, r * N, 3)."""
+        b, n, _ = xyz.shape
+        r = self.config.rate
+        level_xyz, features = xyz, None
+        aggregated = []
+        for i, level in enumerate(self.levels):
+            level_xyz, features = level(level_xyz, features)
+            if i == 0:
+                aggregated.append(features)
+            else:
+                reduced = self.reducers[i - 1](features)
+                aggregated.append(torch.relu(three_interpolate(xyz, level_xyz, reduced)))
+        aggregated.append(xyz)
+        f = torch.cat(aggregated, dim=-1)  # (B, N, 259)
+        h = torch.relu(self.expand1(f))  # (B, N, r * e1)
+        h = h.reshape(b, n, r, -1).transpose(1, 2)  # (B, r, N, e1)
+        h = torch.relu(torch.matmul(h, self.expand2_weight.unsqueeze(0)) + self.expand2_bias)  # (B, r, N, e2)
+        out = self.reconstruct(h.reshape(b, r * n, -1))  # (B, r * N, 3)
+        if self.config.residual:
+            out = out + xyz.repeat(1, r, 1)
+        return out
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -197,7 +197,86 @@ def info(
 # (puup reconstruct: see puup/reconstruct.py)
 
 # ------------------------------------------------------------------ train
-# (puup train: see training/)
+@app.command(no_args_is_help=True)
+def train(
+    data: Path = typer.Argument(..., help="Folder of training meshes (.off .obj .ply .stl).", show_default=False),
+    name: str = typer.Option("default", "--name", "-n", help="Run name: the run lives in RUNS/NAME.", rich_help_panel="Run"),
+    runs: Path = typer.Option(Path("runs"), "--runs", help="Folder holding the runs.", rich_help_panel="Run"),
+    config: str = typer.Option("fast", "--config", "-c", help="Recipe: 'fast' (256 -> 1024, CPU) or 'paper' (1024 -> 4096).", rich_help_panel="Recipe"),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop after this many minutes of this invocation.", rich_help_panel="Budget", show_default=False),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Stop at this total step count [default: the recipe's epochs].", rich_help_panel="Budget", show_default=False),
+    resume: bool = typer.Option(False, "--resume", help="Continue RUNS/NAME from its last checkpoint.", rich_help_panel="Run"),
+    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, batches and augmentation.", rich_help_panel="Run"),
+    device: str = typer.Option("cpu", "--device", help="torch device: cpu or cuda.", rich_help_panel="Run"),
+    val: Optional[Path] = typer.Option(None, "--val", help="Folder of validation meshes [default: a 'val' folder beside DATA, if any].", rich_help_panel="Run", show_default=False),
+    val_every: int = typer.Option(200, "--val-every", help="Validate (and checkpoint) every this many steps; 0 = only at the end.", rich_help_panel="Run"),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Patches per step [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate [default: the recipe's 1e-3].", rich_help_panel="Recipe", show_default=False),
+    loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
+    jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
+    nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
+    patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help="Patches cut from each mesh [default: 100].", rich_help_panel="Recipe", show_default=False),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads.", rich_help_panel="Run", show_default=False),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.", rich_help_panel="Run"),
+    verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel="Run"),
+):
+    """Train PU-Net on your meshes with torch and export it to ONNX (needs torch: the train extra).
+
+    Example: puup train meshes/train --max-minutes 30 --name mine
+             puup upsample scan.ply --model runs/mine/model.onnx
+    """
+    with handle_errors(verbose):
+        if not data.is_dir():
+            raise InputError(f"DATA {data} is not a folder; give a folder of meshes")
+        try:
+            from training.loop import TrainOptions, train as run_training
+        except ImportError as exc:
+            raise InputError(f"puup train needs torch ({exc}); install with: pip install torch==2.13.0 'puup[train]'") from None
+        if val is None and (data.parent / "val").is_dir() and data.resolve() != (data.parent / "val").resolve():
+            val = data.parent / "val"
+        if val is not None and not val.is_dir():
+            raise InputError(f"--val {val} is not a folder")
+        if loss is not None and loss not in ("emd", "chamfer"):
+            raise InputError(f"--loss must be emd or chamfer, got {loss!r}")
+        opts = TrainOptions(
+            data_dir=data, name=name, runs_dir=runs, config=config, max_minutes=max_minutes, steps=steps, resume=resume,
+            seed=seed, device=device, val_dir=val, val_every=val_every, batch_size=batch_size, learning_rate=lr, loss=loss,
+            jitter=jitter, nonuniform=nonuniform, patches_per_mesh=patches_per_mesh, threads=threads,
+        )
+        try:
+            opts.resolved()
+        except ValueError as exc:
+            raise InputError(f"--config: {exc}") from None
+        run_dir = runs / name
+        if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+            raise InputError(f"run folder {run_dir} exists; pass --resume to continue it or choose another --name")
+        if resume and not (run_dir / "last.pt").exists():
+            raise InputError(f"nothing to resume in {run_dir}; drop --resume to start a new run")
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        progress = Progress(
+            TextColumn("training"), BarColumn(), TextColumn("step {task.fields[step]} loss {task.fields[loss]:.4f}"),
+            TimeElapsedColumn(), TimeRemainingColumn(), console=err_console, disable=quiet,
+        )
+        task = progress.add_task("train", total=1.0, step=0, loss=float("nan"))
+
+        def on_step(step: int, fraction: float, parts: dict) -> None:
+            progress.update(task, completed=fraction, step=step, loss=parts["loss"])
+
+        def log(msg: str) -> None:
+            if not quiet:
+                progress.console.print(msg)
+
+        with progress:
+            result = run_training(opts, on_step=on_step, log=log)
+        sys.stdout.write(f"{result.model_path}\n")
+        if not quiet:
+            cd = result.best.get("val_cd")
+            score = f", best val CD {cd * 1e3:.3f}e-3 at step {result.best.get('step')}" if cd is not None else ""
+            err_console.print(
+                f"Trained {result.steps} steps in {result.seconds / 60:.1f} min{score} -> "
+                f"puup upsample SCAN --model {result.model_path}"
+            )
 
 
 def main() -> None:  # pragma: no cover - console entry point

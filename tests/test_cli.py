@@ -1,0 +1,178 @@
+"""The upsample and info commands through typer's CliRunner: exit codes, messages, files."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from puup.cli import app
+
+runner = CliRunner()
+
+
+def write_xyz(path, pts):
+    np.savetxt(path, pts, fmt="%.9f")
+    return path
+
+
+def write_text(path, text):
+    path.write_text(text)
+    return path
+
+
+def sphere(n, seed=0):
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def count_points(path):
+    from puup.io import read_points
+
+    return len(read_points(path).points)
+
+
+@pytest.fixture
+def cloud(tmp_path):
+    return write_xyz(tmp_path / "scan.xyz", sphere(600))
+
+
+def test_help_lists_commands():
+    res = runner.invoke(app, ["--help"])
+    assert res.exit_code == 0
+    for cmd in ("upsample", "info", "train"):
+        assert cmd in res.stdout
+
+
+def test_upsample_defaults_write_4x_beside_input(cloud):
+    res = runner.invoke(app, ["upsample", str(cloud), "--quiet"])
+    assert res.exit_code == 0, res.stderr
+    out = cloud.with_name("scan_x4.xyz")
+    assert res.stdout.strip() == str(out)
+    assert count_points(out) == 2400
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".xyz"])
+def test_upsample_output_format_by_extension(cloud, tmp_path, suffix):
+    out = tmp_path / f"out{suffix}"
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out), "--rate", "2.5", "--quiet"])
+    assert res.exit_code == 0, res.stderr
+    assert count_points(out) == 1500
+
+
+def test_upsample_json_summary(cloud, tmp_path):
+    out = tmp_path / "o.ply"
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out), "--iters", "2", "--json"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["output_points"] == 600 * 16 and len(summary["passes"]) == 2
+
+
+def test_nan_rows_dropped_with_warning(tmp_path):
+    pts = sphere(300)
+    pts[::10] = np.nan
+    src = write_xyz(tmp_path / "nan.xyz", pts)
+    res = runner.invoke(app, ["upsample", str(src)])
+    assert res.exit_code == 0, res.stderr
+    assert "dropped 30 points with non-finite coordinates" in res.stderr
+    assert count_points(tmp_path / "nan_x4.xyz") == 270 * 4
+
+
+@pytest.mark.parametrize(
+    "make,message",
+    [
+        (lambda d: d / "missing.ply", "does not exist"),
+        (lambda d: write_text(d / "empty.xyz", ""), "is empty"),
+        (lambda d: write_text(d / "scan.obj", "v 0 0 0\n"), "unsupported extension"),
+        (lambda d: write_xyz(d / "one.xyz", sphere(1)), "needs at least 16"),
+        (lambda d: write_xyz(d / "allnan.xyz", np.full((40, 3), np.nan)), "no finite points"),
+    ],
+)
+def test_bad_inputs_exit_2_one_line_no_file(tmp_path, make, message):
+    src = make(tmp_path)
+    before = set(tmp_path.iterdir())
+    res = runner.invoke(app, ["upsample", str(src)])
+    assert res.exit_code == 2, res.stderr
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("Error:"), res.stderr
+    assert message in res.stderr.replace("\n", " ")
+    assert set(tmp_path.iterdir()) == before
+
+
+def test_refuses_to_overwrite_without_force(cloud):
+    out = cloud.with_name("scan_x4.xyz")
+    out.write_text("keep me\n")
+    res = runner.invoke(app, ["upsample", str(cloud)])
+    assert res.exit_code == 2 and "pass --force" in res.stderr
+    assert out.read_text() == "keep me\n"
+    res = runner.invoke(app, ["upsample", str(cloud), "--force", "-q"])
+    assert res.exit_code == 0 and count_points(out) == 2400
+
+
+def test_unsupported_output_extension(cloud, tmp_path):
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "o.obj")])
+    assert res.exit_code == 2 and "unsupported extension" in res.stderr
+
+
+def test_corrupt_model_exits_2(cloud, tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x00garbage" * 50)
+    res = runner.invoke(app, ["upsample", str(cloud), "--model", str(bad)])
+    assert res.exit_code == 2 and "not a loadable ONNX model" in res.stderr
+    assert not cloud.with_name("scan_x4.xyz").exists()
+
+
+def test_runtime_failure_exits_1_and_leaves_no_file(cloud, monkeypatch):
+    import puup.upsample
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated failure")
+
+    monkeypatch.setattr(puup.upsample, "upsample_points", boom)
+    res = runner.invoke(app, ["upsample", str(cloud)])
+    assert res.exit_code == 1 and "simulated failure" in res.stderr
+    assert not cloud.with_name("scan_x4.xyz").exists()
+
+
+def test_failed_write_leaves_no_file(cloud, monkeypatch, tmp_path):
+    import puup.io
+
+    def partial_writer(points, attributes, **kwargs):
+        def write(file):
+            file.write(b"12.0 3.0 4")  # some bytes reach the temporary file, then the disk fills
+            raise OSError("No space left on device")
+
+        return write
+
+    monkeypatch.setattr(puup.io, "_text_writer", partial_writer)
+    out = tmp_path / "out"
+    out.mkdir()
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out / "o.xyz")])
+    assert res.exit_code == 1 and "No space left on device" in res.stderr
+    assert list(out.iterdir()) == []
+
+
+def test_rate_iters_conflict_exit_2(cloud):
+    res = runner.invoke(app, ["upsample", str(cloud), "--rate", "20", "--iters", "2"])
+    assert res.exit_code == 2 and "needs 3 passes" in res.stderr
+
+
+def test_info_prints_metadata_json():
+    res = runner.invoke(app, ["info", "--json"])
+    assert res.exit_code == 0
+    meta = json.loads(res.stdout)
+    assert meta["rate"] == 4 and meta["puup_format_version"] == 1
+
+
+def test_info_missing_model_exits_2(tmp_path):
+    res = runner.invoke(app, ["info", str(tmp_path / "none.onnx")])
+    assert res.exit_code == 2
+
+
+def test_runtime_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = "import puup.cli, puup.upsample, puup.io, puup.model, sys; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -34,6 +34,10 @@ TEXT_NORMAL_TOLERANCE = 1e-2
 # Lines of text files starting with these are comments (CloudCompare writes `//X,Y,Z`).
 TEXT_COMMENTS = ("#", "//")
 # Rows formatted per chunk when writing text, so memory stays bounded for huge clouds.
+# PCD coordinates are written as float32 when that moves no point by more than this
+# fraction of the cloud's extent (PCL's point types and open3d's legacy reader only read
+# F 4); georeferenced clouds, where float32 would cost millimetres, get F 8.
+PCD_FLOAT32_TOLERANCE = 1e-6
 TEXT_WRITE_CHUNK = 65536
 
 
@@ -156,7 +160,8 @@ def write_points(
     attributes: optional ``colors`` (N, 3) uint8, ``normals`` (N, 3) and ``intensity``
         (N,), both converted to float32.
     PLY: binary_little_endian, ``double`` x y z, then float nx ny nz, uchar red green
-    blue, float intensity, for the attributes given. PCD: DATA binary, x y z F 8, then
+    blue, float intensity, for the attributes given. PCD: DATA binary, x y z F 4 (F 8 when float32 would move
+    a point by more than PCD_FLOAT32_TOLERANCE of the extent), then
     normal_x normal_y normal_z F 4, rgb U 4 (packed 0xAARRGGBB, alpha 255), intensity F 4.
     XYZ/TXT: ``x y z`` per line, attributes not written. PTS: a count line, then
     ``x y z [intensity]``. Text uses the shortest repr that reads back bit-exact.
@@ -232,6 +237,8 @@ def _finish_cloud(path: Path, fmt: str, columns: _Columns) -> PointCloud:
     if n_dropped:
         points = points[finite]
         attributes = {key: value[finite] for key, value in attributes.items()}
+    # Copies, so no array is a read-only view into the file's bytes.
+    attributes = {key: np.array(value, order="C") for key, value in attributes.items()}
     return PointCloud(np.ascontiguousarray(points), attributes, fmt, n_dropped)
 
 
@@ -290,7 +297,7 @@ def _raise_bad_line(
     """Slow reference scan behind `_parse_text_table`: raise InputError at the first bad line."""
     n_columns = None
     n_rows = 0
-    for number, line in enumerate(text.splitlines(), start=line_offset + 1):
+    for number, line in enumerate(text.split("\n"), start=line_offset + 1):
         if number <= line_offset + skiprows:
             continue
         if max_rows is not None and n_rows >= max_rows:
@@ -319,6 +326,7 @@ def _raise_bad_line(
 
 
 def _current_umask() -> int:
+    """The process umask (reading it means setting it, so it is set straight back)."""
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
@@ -478,7 +486,9 @@ def _read_ply_ascii(
     text = data[header.body_offset :].decode("ascii", errors="replace")
     skip = sum(e.count for e in before)  # one line per item in ascii PLY
     first_line = header.n_lines + skip + 1
-    if any(p.count_dtype is not None for p in vertex.properties):
+    if vertex.count == 0:
+        values = [np.empty(0) for _ in vertex.properties]
+    elif any(p.count_dtype is not None for p in vertex.properties):
         rows = text.splitlines()[skip : skip + vertex.count]
         values = _walk_ply_ascii_rows(path, rows, vertex, first_line)
     else:
@@ -531,6 +541,8 @@ def _read_ply_binary(
     offset = header.body_offset
     for element in before:
         offset = _skip_ply_binary_element(path, data, offset, element, order)
+    if vertex.count == 0:
+        return {p.name: (np.empty(0), p.dtype) for p in vertex.properties if p.count_dtype is None}
     if any(p.count_dtype is not None for p in vertex.properties):
         columns, _ = _walk_ply_binary_element(path, data, offset, vertex, order)
         return {p.name: (c, p.dtype) for p, c in zip(vertex.properties, columns) if p.count_dtype is None}
@@ -757,9 +769,12 @@ def _parse_pcd_header(path: Path, data: bytes) -> _PcdHeader:
     counts = entries.get("COUNT", ["1"] * len(names))
     if not (len(names) == len(entries["SIZE"]) == len(entries["TYPE"]) == len(counts)):
         raise _pcd_header_error(path, "FIELDS, SIZE, TYPE and COUNT have different lengths")
+    duplicates = sorted({name for name in names if name != "_" and names.count(name) > 1})
+    if duplicates:
+        raise _pcd_header_error(path, f"field {duplicates[0]!r} appears twice")
     fields = []
     for name, size, kind, count in zip(names, entries["SIZE"], entries["TYPE"], counts):
-        code = _PCD_TYPES.get((kind, int(size) if size.isdigit() else -1))
+        code = _PCD_TYPES.get((kind.upper(), int(size) if size.isdigit() else -1))
         if code is None or not count.isdigit() or int(count) < 1:
             raise _pcd_header_error(path, f"field {name!r} has unsupported TYPE {kind} SIZE {size} COUNT {count}")
         fields.append(_PcdField(name, np.dtype("<" + code), int(count)))
@@ -862,7 +877,7 @@ def _ascii_packed_rgb(values: np.ndarray) -> np.ndarray:
     """Packed colours written as text → (N,) uint32.
 
     PCL and open3d write them as the uint32 integer; old PCL wrote the float whose bits
-    hold the colour (a tiny or NaN float, never a whole number >= 1).
+    hold the colour, which for alpha 0 or 255 is tiny or negative, never a whole number >= 1.
     """
     values = np.nan_to_num(values)
     whole = (values == np.rint(values)) & (values >= 1) & (values < 2**32)
@@ -948,8 +963,17 @@ def _decompress_lzf_naive(data: bytes, size: int) -> bytes:
     return bytes(out)
 
 
+def pcd_coordinate_type(points: np.ndarray) -> str:
+    """'<f4' when float32 keeps the coordinates within PCD_FLOAT32_TOLERANCE of the cloud's
+    extent (what PCL and open3d's legacy reader expect), else '<f8' (georeferenced data)."""
+    extent = float(np.ptp(points, axis=0).max()) if len(points) > 1 else 0.0
+    error = float(np.abs(points.astype(np.float32).astype(np.float64) - points).max())
+    return "<f4" if error <= PCD_FLOAT32_TOLERANCE * max(extent, np.finfo(np.float64).tiny) else "<f8"
+
+
 def _pcd_writer(points: np.ndarray, attributes: dict[str, np.ndarray]) -> Callable[[BinaryIO], None]:
-    fields = [("x", "<f8", points[:, 0]), ("y", "<f8", points[:, 1]), ("z", "<f8", points[:, 2])]
+    coord = pcd_coordinate_type(points)
+    fields = [("x", coord, points[:, 0]), ("y", coord, points[:, 1]), ("z", coord, points[:, 2])]
     if "normals" in attributes:
         fields += [(n, "<f4", attributes["normals"][:, i]) for i, n in enumerate(("normal_x", "normal_y", "normal_z"))]
     if "colors" in attributes:

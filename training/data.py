@@ -39,7 +39,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,7 +55,7 @@ logger = logging.getLogger(__name__)
 GT_POINTS = 1024
 # Patches per mesh when not scaled by area: PU-Net cuts 100 patches from each of its 40 meshes.
 PATCHES_PER_MESH = 100
-# Geodesic patch radii (normalised-mesh units, mesh in the unit sphere); one is drawn per patch so patches vary in scale.
+# Geodesic patch radii in normalised-mesh units (mesh in the unit sphere); one drawn per patch, so scales vary.
 PATCH_RADII = (0.15, 0.2, 0.25, 0.3)
 # Dense candidates per kept gt point for a flat disk of the patch radius: 4 leaves FPS room to space points evenly.
 CANDIDATE_FACTOR = 4.0
@@ -64,7 +63,7 @@ CANDIDATE_FACTOR = 4.0
 GRAPH_NEIGHBOURS = 10
 # Largest turn (degrees) between face normals across a graph edge: 150 keeps sharp CAD edges, cuts thin-wall shortcuts.
 MAX_NORMAL_TURN_DEG = 150.0
-# Triangles are split until their longest edge is at most this fraction of the smallest radius, so candidate regions are tight.
+# Triangles are split until every edge is at most this fraction of the smallest radius: tight candidate regions.
 REFINE_EDGE_FRACTION = 0.25
 # When a ball holds fewer than gt_points candidates its radius is multiplied by this factor and the patch retried.
 RADIUS_GROWTH = 1.25
@@ -179,7 +178,11 @@ class PatchSet(NamedTuple):
 
 
 class NormalizedMesh(NamedTuple):
-    """``vertices: (V, 3) float64`` normalised; ``centre: (3,) float64`` and ``scale: float`` with ``vertices = (orig - centre) / scale``."""
+    """A mesh normalised to the unit sphere about its bounding-box centre.
+
+    ``vertices: (V, 3) float64`` equal to ``(original - centre) / scale``;
+    ``centre: (3,) float64``; ``scale: float``.
+    """
 
     vertices: np.ndarray
     centre: np.ndarray
@@ -194,21 +197,32 @@ class SurfaceSample(NamedTuple):
 
 
 class GeodesicBall(NamedTuple):
-    """``index: (K,) int64`` indices of the points within the geodesic radius; ``distance: (K,) float64`` their graph distances."""
+    """Points within a geodesic radius.
+
+    ``index: (K,) int64`` sorted indices of those points; ``distance: (K,) float64`` their
+    graph distances from the source (Euclidean edge lengths, not squared).
+    """
 
     index: np.ndarray
     distance: np.ndarray
 
 
 class Batch(NamedTuple):
-    """``inputs: (B, n_in, 3) float32`` FPS-ordered; ``gts: (B, gt_points, 3) float32``; both normalised by the input's centroid and radius."""
+    """A training or validation batch, normalised jointly by the inputs' centroid and radius.
+
+    ``inputs: (B, n_in, 3) float32`` FPS-ordered; ``gts: (B, gt_points, 3) float32``.
+    """
 
     inputs: np.ndarray
     gts: np.ndarray
 
 
 class NormalizedPair(NamedTuple):
-    """Jointly normalised ``inputs (B, n, 3)``, ``gts (B, m, 3)``; ``centroid: (B, 1, 3)`` and ``radius: (B, 1, 1)`` of the inputs, float64."""
+    """Input and gt patches normalised jointly, with what undoes it (all float64).
+
+    ``inputs: (B, n, 3)``, ``gts: (B, m, 3)``; the inputs' ``centroid: (B, 1, 3)`` and
+    farthest-point ``radius: (B, 1, 1)``, so that ``original = x * radius + centroid``.
+    """
 
     inputs: np.ndarray
     gts: np.ndarray
@@ -230,6 +244,8 @@ def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
     _check_points("vertices", vertices)
     if not isinstance(faces, np.ndarray) or faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"faces must be an array of shape (F, 3), got {getattr(faces, 'shape', type(faces))}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise TypeError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
     if len(faces) == 0:
         raise ValueError("faces is empty; a mesh needs at least one triangle")
     if faces.min() < 0 or faces.max() >= len(vertices):
@@ -258,7 +274,11 @@ def _triangle_areas(corners: np.ndarray) -> np.ndarray:
 
 
 def _sample_in_triangles(corners: np.ndarray, cumulative_area: np.ndarray, n: int, rng: np.random.Generator):
-    """Area-uniform samples in a triangle soup: ``corners (T, 3, 3)``, ``cumulative_area (T,)`` → points (n, 3), triangle (n,)."""
+    """Area-uniform samples in a triangle soup.
+
+    ``corners: (T, 3, 3) float64``, ``cumulative_area: (T,) float64`` → points
+    ``(n, 3) float64`` and the ``(n,) int64`` triangle each lies in.
+    """
     tri = np.searchsorted(cumulative_area, rng.random(n) * cumulative_area[-1], side="right")
     tri = np.minimum(tri, len(corners) - 1)
     u, v = rng.random(n), rng.random(n)
@@ -269,7 +289,9 @@ def _sample_in_triangles(corners: np.ndarray, cumulative_area: np.ndarray, n: in
     return points, tri.astype(np.int64)
 
 
-def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, n: int, *, rng: np.random.Generator) -> SurfaceSample:
+def sample_surface_points(
+    vertices: np.ndarray, faces: np.ndarray, n: int, *, rng: np.random.Generator
+) -> SurfaceSample:
     """Draw ``n`` points uniformly by area on a triangle mesh.
 
     ``vertices: (V, 3)`` float (converted to float64), ``faces: (F, 3)`` integer indices.
@@ -375,7 +397,9 @@ def find_geodesic_ball(
     return GeodesicBall(inside.astype(np.int64), geodesic[inside])
 
 
-def sample_farthest_points(points: np.ndarray, n: int, *, start: int = 0, bucket_height: int | None = None) -> np.ndarray:
+def sample_farthest_points(
+    points: np.ndarray, n: int, *, start: int = 0, bucket_height: int | None = None
+) -> np.ndarray:
     """Farthest point sampling: ``(n,) int64`` indices into ``points (N, 3)``, in selection order from ``start``.
 
     Points are converted to float32 for fpsample. With ``bucket_height`` the bucket
@@ -430,7 +454,7 @@ def _prepare_mesh(vertices: np.ndarray, faces: np.ndarray, settings: PatchSettin
     corners, parent = refine_triangles(corners, settings.refine_edge_fraction * min(settings.radii))
     normals = corners_normals[parent] if has_consistent_winding(faces) else None
     if normals is None:
-        logger.info("mesh winding is inconsistent; geodesic graph will not test normals")
+        logger.info("mesh winding is inconsistent; the geodesic graph will not test normals")
     centroids = corners.mean(axis=1)
     reach = float(np.linalg.norm(corners - centroids[:, None], axis=2).max())
     cumulative = np.cumsum(_triangle_areas(corners))
@@ -469,7 +493,12 @@ def _extract_patch(mesh: _PreparedMesh, seed: np.ndarray, seed_tri: int, radius:
 
 
 def build_mesh_patches(
-    vertices: np.ndarray, faces: np.ndarray, settings: PatchSettings = PatchSettings(), *, rng: np.random.Generator
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    settings: PatchSettings = PatchSettings(),
+    *,
+    rng: np.random.Generator,
+    name: str = "mesh",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Cut geodesic patches from one mesh (see the module docstring for the method).
 
@@ -477,7 +506,7 @@ def build_mesh_patches(
     Returns ``patches: (P, gt_points, 3) float32``, each normalised by itself, and
     ``radius: (P,) float32`` the geodesic radius each was grown to (normalised-mesh
     units). P may be less than asked (down to 0) where balls stay too small even after
-    growing, e.g. on tiny disconnected parts.
+    growing, e.g. on tiny disconnected parts or narrow strips; ``name`` is for the log.
     """
     mesh = _prepare_mesh(vertices, faces, settings)
     if settings.patches_per_area is not None:
@@ -496,7 +525,7 @@ def build_mesh_patches(
                 break
             radius *= settings.radius_growth
     if len(patches) < count:
-        logger.info("%d of %d patches dropped: too few surface points within the radius", count - len(patches), count)
+        logger.info("%s: %d of %d patches dropped, too little surface within the radius", name, count - len(patches), count)
     if not patches:
         return np.zeros((0, settings.gt_points, 3), np.float32), np.zeros(0, np.float32)
     return np.stack(patches), np.asarray(used, dtype=np.float32)
@@ -555,8 +584,8 @@ def _load_cache(path: Path) -> PatchSet:
 
 def _save_cache(path: Path, result: PatchSet, settings: PatchSettings) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp.npz")
-    os.close(fd)
+    # Written next to the target, then renamed, so a reader never sees half a file.
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
     try:
         np.savez(
             tmp,
@@ -609,7 +638,7 @@ def build_patches(
         try:
             mesh = read_mesh(path)
             mesh_patches, mesh_radius = build_mesh_patches(
-                mesh.vertices, mesh.faces, settings, rng=_mesh_rng(settings, digest)
+                mesh.vertices, mesh.faces, settings, rng=_mesh_rng(settings, digest), name=path.name
             )
             if len(mesh_patches) == 0:
                 raise InputError(f"mesh file {path} gave no patch of {settings.gt_points} points; it is too small")

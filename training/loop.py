@@ -30,6 +30,8 @@ LR_FLOOR = 0.05
 LOG_EVERY = 10
 # Points per validation input and output: the PU-GAN test protocol (2048 -> 8192).
 VAL_INPUT_POINTS = 2048
+# Threads for the exact EMD matching (scipy releases the GIL): 2 halves its time here.
+EMD_WORKERS = 2
 # Seed of the validation inputs and ground truths (fixed, so scores compare across runs).
 VAL_SEED = 1234
 
@@ -120,7 +122,7 @@ def validate(runner, items: list[dict]) -> dict:
     for item in items:
         pred = upsample_points(item["input"], runner).points
         cds.append(chamfer_distance(pred, item["gt"]))
-        p2s.append(float(np.mean(point_to_surface(pred, item["vertices"], item["faces"]))))
+        p2s.append(float(np.mean(point_to_surface(pred, (item["vertices"], item["faces"])))))
     return {"val_cd": float(np.mean(cds)), "val_p2s": float(np.mean(p2s)), "per_shape_cd": dict(zip((i["name"] for i in items), cds))}
 
 
@@ -226,10 +228,13 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         }, tmp)
         tmp.replace(path)
 
+    validated_at = -1
+
     def run_validation(elapsed: float) -> None:
-        nonlocal best
-        if not val_items:
+        nonlocal best, validated_at
+        if not val_items or validated_at == step:
             return
+        validated_at = step
         model.eval()
         scores = validate(TorchRunner(model, opts.device), val_items)
         model.train()
@@ -256,12 +261,12 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         inputs = torch.from_numpy(batch.inputs).to(opts.device)
         gts = torch.from_numpy(batch.gts).to(opts.device)
         pred = model(inputs)
-        loss, parts = total_loss(pred, gts, alpha=cfg.alpha, kind=cfg.loss)
+        loss, parts = total_loss(pred, gts, alpha=cfg.alpha, kind=cfg.loss, workers=EMD_WORKERS)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
         step += 1
-        for k, v in {"loss": float(loss), **{k: float(v) for k, v in parts.items()}}.items():
+        for k, v in {"loss": float(loss.detach()), **{k: float(v) for k, v in parts.items()}}.items():
             running[k] = running.get(k, 0.0) + v
         if step % LOG_EVERY == 0:
             avg = {k: v / LOG_EVERY for k, v in running.items()}
@@ -269,13 +274,12 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
             log_file.flush()
             running = {}
         if on_step is not None:
-            on_step(step, progress, {"loss": float(loss)})
+            on_step(step, progress, {"loss": float(loss.detach())})
         if opts.val_every and step % opts.val_every == 0:
             run_validation(elapsed_before + time.perf_counter() - t0)
             save(last_path, elapsed_before + time.perf_counter() - t0)
     elapsed = elapsed_before + time.perf_counter() - t0
-    if step > start_step or not best:
-        run_validation(elapsed)
+    run_validation(elapsed)
     save(last_path, elapsed)
     if not (run_dir / "best.pt").exists():
         save(run_dir / "best.pt", elapsed)

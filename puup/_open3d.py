@@ -12,11 +12,15 @@ import functools
 
 @functools.cache
 def import_open3d():
-    """Return the open3d module, preloading libusb from ``libusb-package`` if present."""
-    try:
-        import open3d  # noqa: F401
+    """Return the open3d module, preloading libusb from ``libusb-package`` if present.
 
-        return open3d
+    open3d prints its warnings to stdout, which carries puup's results; puup reports
+    failures itself, so open3d is set to print errors only.
+    """
+    try:
+        import open3d
+
+        return _quiet(open3d)
     except ImportError as exc:
         if "libusb" not in str(exc):
             raise
@@ -28,4 +32,9 @@ def import_open3d():
     ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
     import open3d
 
-    return open3d
+    return _quiet(open3d)
+
+
+def _quiet(o3d):
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d

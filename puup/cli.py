@@ -191,10 +191,253 @@ def info(
         Console().print(table)
 
 # ------------------------------------------------------------------ eval
-# (puup eval: see puup/metrics.py)
+from puup import defaults as _eval_defaults  # noqa: E402 - light module: the defaults shown in --help
+
+EVAL_INPUT_PANEL = "Input"
+EVAL_METRIC_PANEL = "Metrics"
+EVAL_OUTPUT_PANEL = "Output"
+
+
+def _eval_summary_table(title: str, values: dict):
+    """Rich table of one shape's (or the pooled) metrics: raw, and scaled as the papers print them
+    (deviation x1e2 as PU-Net; P2F, CD, HD x1e3 as PU-GAN/PU-GCN; NUC unscaled)."""
+    from rich.table import Table
+
+    table = Table(title=title)
+    for name in ("Metric", "Value", "x1e2 (PU-Net)", "x1e3 (PU-GCN)"):
+        table.add_column(name, justify="left" if name == "Metric" else "right")
+    table.add_row("P2F / deviation mean", f"{values['p2f_mean']:.6g}", f"{values['deviation_mean_in_1e-2']:.4f}",
+                  f"{values['p2f_mean_in_1e-3']:.4f}")
+    table.add_row("P2F / deviation std", f"{values['p2f_std']:.6g}", f"{values['deviation_std_in_1e-2']:.4f}",
+                  f"{values['p2f_std_in_1e-3']:.4f}")
+    for key, value in values["nuc"].items():
+        table.add_row(f"NUC, disks of {key}", f"{value:.4f}", "", "")
+    if values.get("cd") is not None:
+        table.add_row("CD (squared, unit spheres)", f"{values['cd']:.6g}", "", f"{values['cd_in_1e-3']:.4f}")
+        table.add_row("HD (PU-GAN: squared, summed)", f"{values['hd']:.6g}", "", f"{values['hd_in_1e-3']:.4f}")
+        table.add_row("HD (max, not squared)", f"{values['hd_max']:.6g}", "", "")
+    if values.get("emd") is not None:
+        table.add_row("EMD" + ("" if values.get("emd_exact") else " (APPROX: subsets)"), f"{values['emd']:.6g}", "", "")
+    return table
+
+
+def _eval_shapes_table(shapes: list):
+    """Rich table: one row per shape of a folder evaluation."""
+    from rich.table import Table
+
+    sizes = list(shapes[0]["nuc"])
+    table = Table(title="Per shape")
+    for name in ("Shape", "Points", "P2F mean e-3", f"NUC {sizes[0]}", f"NUC {sizes[-1]}", "CD e-3", "HD e-3"):
+        table.add_column(name, justify="left" if name == "Shape" else "right")
+    for s in shapes:
+        nuc = list(s["nuc"].values())
+        table.add_row(
+            s["name"], f"{s['n_points']:,}", f"{s['p2f_mean_in_1e-3']:.4f}", f"{nuc[0]:.4f}", f"{nuc[-1]:.4f}",
+            f"{s['cd_in_1e-3']:.4f}" if s.get("cd") is not None else "-",
+            f"{s['hd_in_1e-3']:.4f}" if s.get("hd") is not None else "-",
+        )
+    return table
+
+
+@app.command(name="eval", no_args_is_help=True)
+def eval_command(
+    pred: Path = typer.Argument(..., help="Predicted point set (.ply/.xyz/.txt/.pts/.pcd), or a folder of them.", show_default=False),
+    mesh: Optional[Path] = typer.Option(
+        None, "--mesh", help="Ground-truth mesh (.off/.obj/.ply/.stl) of a single PRED file.",
+        rich_help_panel=EVAL_INPUT_PANEL, show_default=False,
+    ),
+    gt: Optional[Path] = typer.Option(
+        None, "--gt", help="Ground-truth points of a single PRED file, for CD, HD and EMD.",
+        rich_help_panel=EVAL_INPUT_PANEL, show_default=False,
+    ),
+    mesh_dir: Optional[Path] = typer.Option(
+        None, "--mesh-dir", help="Folder of meshes for a PRED folder, paired by file name (stem).",
+        rich_help_panel=EVAL_INPUT_PANEL, show_default=False,
+    ),
+    gt_dir: Optional[Path] = typer.Option(
+        None, "--gt-dir", help="Folder of ground-truth points for a PRED folder, paired by name.",
+        rich_help_panel=EVAL_INPUT_PANEL, show_default=False,
+    ),
+    disks: int = typer.Option(
+        _eval_defaults.NUC_DISKS, "--disks", "-D", min=1, help="NUC disks per shape (PU-Net: 1000).",
+        rich_help_panel=EVAL_METRIC_PANEL,
+    ),
+    seed: int = typer.Option(
+        _eval_defaults.SEED, "--seed", help="Seed of the disk centres (and EMD subsets); same seed, same numbers.",
+        rich_help_panel=EVAL_METRIC_PANEL,
+    ),
+    normalise: bool = typer.Option(
+        False, "--normalise", help="Report P2F in units of the mesh's bounding sphere (centroid, furthest vertex) "
+        "instead of mesh units, for meshes not already in the unit sphere.", rich_help_panel=EVAL_METRIC_PANEL,
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON instead of tables.", rich_help_panel=EVAL_OUTPUT_PANEL),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=EVAL_OUTPUT_PANEL),
+    verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=EVAL_OUTPUT_PANEL),
+):
+    """Score predicted points against the true surface: P2F (deviation), NUC, CD, HD, EMD.
+
+    Formulas and conventions: docs/metrics.md. NUC pools all shapes of a folder.
+
+    Example: puup eval chair_x4.xyz --mesh chair.off --gt chair_gt.xyz
+             puup eval results/ --mesh-dir meshes/ --gt-dir gt/ --json
+    """
+    import time
+
+    from puup import metrics
+
+    with handle_errors(verbose):
+        t0 = time.perf_counter()
+        options = dict(n_disks=disks, seed=seed, normalise_mesh=normalise)
+        if pred.is_dir():
+            if mesh is not None or gt is not None:
+                raise InputError(f"{pred} is a folder: give --mesh-dir (and --gt-dir), not --mesh/--gt")
+            if mesh_dir is None:
+                raise InputError(f"{pred} is a folder: give --mesh-dir with a mesh of the same name for each file")
+            pairs = metrics.pair_folder_files(pred, mesh_dir, gt_dir)
+        else:
+            if not pred.exists():
+                raise InputError(f"prediction {pred} does not exist; check the path")
+            if mesh_dir is not None or gt_dir is not None:
+                raise InputError(f"{pred} is a file: give --mesh (and --gt), not --mesh-dir/--gt-dir")
+            if mesh is None:
+                raise InputError(f"give the ground-truth surface of {pred} with --mesh MESH")
+            pairs = [(pred.stem, pred, mesh, gt)]
+        progress, task = None, None
+        if not quiet:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            progress = Progress(
+                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                console=err_console, transient=True,
+            )
+            progress.start()
+            task = progress.add_task("evaluating", total=len(pairs))
+        shapes = []
+        try:
+            for name, pred_path, mesh_path, gt_path in pairs:
+                if progress is not None:
+                    progress.update(task, description=f"evaluating {name}")
+                shapes.append(metrics.evaluate_files(pred_path, mesh_path, gt_path, **options))
+                if progress is not None:
+                    progress.advance(task)
+        finally:
+            if progress is not None:
+                progress.stop()
+        seconds = time.perf_counter() - t0
+        if pred.is_dir():
+            pooled = metrics.pool_evaluations(shapes)
+            result = {"shapes": [s.to_dict() for s in shapes], "pooled": pooled, "seconds": seconds}
+        else:
+            result = shapes[0].to_dict()
+        if as_json:
+            print_json(result)
+        else:
+            out = Console()
+            if pred.is_dir():
+                out.print(_eval_shapes_table(result["shapes"]))
+                out.print(_eval_summary_table(f"Pooled over {len(shapes)} shapes", pooled))
+            else:
+                out.print(_eval_summary_table(f"{pred.name} vs {mesh.name}", result))
+        if not quiet:
+            approx = any(s.emd_exact is False for s in shapes)
+            err_console.print(
+                f"Evaluated {len(shapes)} shape{'s' * (len(shapes) != 1)} ({sum(s.n_points for s in shapes):,} points, "
+                f"{disks} geodesic disks each; {seconds:.1f} s)"
+                + ("; EMD approximate (random subsets)" if approx else "")
+                + (" -> add --json for machine-readable numbers" if not as_json else "")
+            )
 
 # ------------------------------------------------------------------ reconstruct
-# (puup reconstruct: see puup/reconstruct.py)
+from puup import defaults as _reconstruct_defaults  # noqa: E402 - light module: the defaults shown in --help
+
+NORMALS_PANEL = "Normals"
+POISSON_PANEL = "Poisson"
+
+
+@app.command(no_args_is_help=True)
+def reconstruct(
+    input: Path = typer.Argument(..., help="Point cloud to mesh: .ply, .xyz/.txt/.pts or .pcd.", show_default=False),
+    output: Optional[Path] = typer.Option(
+        None, "--output", "-o", help="Mesh file: .ply, .obj or .stl by extension \\[default: INPUT_mesh.ply beside the input].",
+        rich_help_panel=OUTPUT_PANEL, show_default=False,
+    ),
+    normals: str = typer.Option(
+        "estimate", "--normals", help="'estimate' (PCA over neighbours, then orient) or 'keep' the file's oriented normals.",
+        rich_help_panel=NORMALS_PANEL,
+    ),
+    orient_k: int = typer.Option(
+        _reconstruct_defaults.ORIENT_K, "--orient-k", help="Neighbours of the graph along which orientation propagates.",
+        rich_help_panel=NORMALS_PANEL,
+    ),
+    depth: int = typer.Option(
+        _reconstruct_defaults.POISSON_DEPTH, "--depth", "-d", help=f"Poisson octree depth, 1..{_reconstruct_defaults.POISSON_MAX_DEPTH}: +1 doubles the resolution.",
+        rich_help_panel=POISSON_PANEL,
+    ),
+    scale: float = typer.Option(
+        _reconstruct_defaults.POISSON_SCALE, "--scale", help="Reconstruction cube over the points' bounding cube (>= 1).",
+        rich_help_panel=POISSON_PANEL,
+    ),
+    linear_fit: bool = typer.Option(False, "--linear-fit", help="Place surface vertices by linear interpolation.", rich_help_panel=POISSON_PANEL),
+    trim_quantile: float = typer.Option(
+        _reconstruct_defaults.TRIM_QUANTILE, "--trim-quantile", help="Remove this fraction of lowest-density vertices (0 disables).",
+        rich_help_panel=POISSON_PANEL,
+    ),
+    threads: int = typer.Option(
+        _reconstruct_defaults.POISSON_THREADS, "--threads", "-t",
+        help="Poisson solver threads: more is faster, but only 1 gives the same mesh bit for bit.",
+        rich_help_panel=POISSON_PANEL,
+    ),
+    force: bool = typer.Option(False, "--force", "-f", help="Overwrite the output if it exists.", rich_help_panel=OUTPUT_PANEL),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=OUTPUT_PANEL),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout instead of the path.", rich_help_panel=OUTPUT_PANEL),
+    verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
+):
+    """Mesh a point cloud: normals, screened Poisson, trim low-density parts, drop small pieces.
+
+    Example: puup reconstruct scan_x4.ply                  (writes scan_x4_mesh.ply)
+             puup reconstruct scan.pcd -o scan.obj --depth 10
+    """
+    from puup.reconstruct import reconstruct_file
+
+    with handle_errors(verbose):
+        progress = None
+        if not quiet and err_console.is_terminal:  # a spinner off a terminal only leaves a blank line
+            from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            progress = Progress(
+                SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=err_console, transient=True,
+            )
+            progress.start()
+        tasks: list = []
+
+        def on_stage(name: str) -> None:
+            if progress is not None:
+                if tasks:
+                    progress.update(tasks[-1], visible=False)
+                tasks.append(progress.add_task(name, total=None))
+
+        try:
+            result = reconstruct_file(
+                input, output, force=force, normals=normals, depth=depth, scale=scale, linear_fit=linear_fit,
+                trim_quantile=trim_quantile, orient_k=orient_k, threads=threads, on_stage=on_stage,
+            )
+        finally:
+            if progress is not None:
+                progress.stop()
+        rec = result.reconstruction
+        if as_json:
+            print_json(result.as_dict())
+        else:
+            sys.stdout.write(f"{result.path}\n")
+        if not quiet:
+            if result.dropped_nonfinite:
+                err_console.print(f"[yellow]Warning:[/yellow] dropped {result.dropped_nonfinite:,} points with non-finite coordinates")
+            from rich.markup import escape
+
+            if rec.orientation_note:
+                err_console.print(f"[yellow]Warning:[/yellow] {escape(rec.orientation_note)}", soft_wrap=True)
+            err_console.print(escape(result.summary()), soft_wrap=True)
+
 
 # ------------------------------------------------------------------ train
 @app.command(no_args_is_help=True)

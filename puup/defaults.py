@@ -32,14 +32,16 @@ DEFAULT_MODEL_NAME = "punet_x4.onnx"
 # --- metrics ------------------------------------------------------------------------
 # NUC disk areas as fractions of the surface area: PU-Net's Table 1 columns (0.2 ... 1.2 %).
 NUC_P_VALUES = (0.002, 0.004, 0.006, 0.008, 0.010, 0.012)
-# NUC disks per shape: PU-Net and PU-GAN's evaluation code both place 1000.
+# NUC disks per shape: PU-GAN/PU-GCN evaluate.py read 1000 disks per shape (sample_number).
 NUC_DISKS = 1000
-# Steiner points on mesh edges are at most (smallest disk radius / this) apart: 4 keeps the
-# geodesic error under 0.5 % on the test surfaces (docs/metrics.md), and graphs small.
-GEODESIC_SEGMENTS_PER_RADIUS = 4
+# Steiner points on mesh edges are at most (smallest disk radius / this) apart. With 12
+# (and the next line) NUC is within 0.9 % of a 2.7x denser graph on every val mesh
+# (docs/metrics.md); 8 doubles the worst NUC error, 16 costs ~1.5x the time.
+GEODESIC_SEGMENTS_PER_RADIUS = 12
 # Every mesh edge is cut into at least this many segments, even short ones: with vertices
-# only (1), graph paths zig-zag and overestimate geodesics by up to 15 %; 4 gives < 1 %.
-GEODESIC_MIN_EDGE_SEGMENTS = 4
+# only (1), graph paths zig-zag and overestimate geodesics by up to 15 %; the error falls
+# as 1/segments^2 (8: ~0.1 % median) while the graph grows as segments^2.
+GEODESIC_MIN_EDGE_SEGMENTS = 8
 # Dijkstra stops this many Steiner spacings past the largest disk radius, so the entry
 # point of a target's face is found even when it lies a little beyond the radius.
 GEODESIC_LIMIT_SPACINGS = 2.0
@@ -54,5 +56,48 @@ EMD_EXACT_LIMIT = 4096
 # print CD, HD and P2F in 1e-3.
 DEVIATION_DISPLAY_SCALE = 1e2
 CD_HD_P2F_DISPLAY_SCALE = 1e3
-# File suffixes `puup eval` pairs in folders (point sets; meshes are io.MESH_SUFFIXES).
-EVAL_POINT_SUFFIXES = (".xyz", ".txt", ".pts", ".ply", ".pcd")
+
+# --- reconstruction -----------------------------------------------------------------
+# Poisson octree depth: depth 9 resolves 1/512 of the reconstruction cube, finer than the
+# spacing of 2048-32768-point clouds of one object; deeper levels only add time and noise.
+POISSON_DEPTH = 9
+# Deepest octree accepted: every level multiplies memory and time by up to 4-8x, and
+# depth 12 already needs gigabytes on a 10^6-point scan.
+POISSON_MAX_DEPTH = 12
+# Reconstruction cube = this x the points' bounding cube: PoissonRecon's default, so the
+# surface is not clipped where it reaches the cube's faces.
+POISSON_SCALE = 1.1
+# Fraction of the Poisson vertices with the lowest sample density removed afterwards:
+# they are where the surface was extrapolated far from any point (bubbles over holes
+# and open boundaries); 0 disables trimming.
+TRIM_QUANTILE = 0.01
+# Neighbours in the Riemannian graph along which normal orientation is propagated
+# (open3d's orient_normals_consistent_tangent_plane k), issue 5's value. Caution: on the
+# val meshes k = 15 gives higher F-scores (mean 0.79 vs 0.67 from 2048 points, 0.99 vs
+# 0.80 from 8192, depth 8): a 100-neighbour graph bridges thin parts and flips them.
+ORIENT_K = 100
+# Neighbours whose covariance gives each estimated normal (PCA plane fit): 30 averages
+# out 1 % noise and stays local on 2048-point shapes.
+NORMAL_K = 30
+# ... and none farther than this many median nearest-neighbour spacings, so a sparse
+# point's neighbourhood does not bridge a gap to another part of the surface.
+NORMAL_RADIUS_SPACINGS = 10.0
+# Fewest finite points `puup reconstruct` accepts: below this Poisson has too few
+# samples to fit an indicator function and normals have too few neighbours.
+RECONSTRUCT_MIN_POINTS = 100
+# Points are collinear when the second principal extent (singular value) is below this
+# fraction of the first: no surface can be fitted through a line.
+COLLINEAR_TOLERANCE = 1e-4
+# The orientation fallback treats a cloud as flat when its third principal extent is
+# below this fraction of its first, and then aligns normals with the thinnest axis.
+FLAT_TOLERANCE = 0.05
+# Connected pieces with less than this fraction of the largest piece's area are removed
+# after trimming: they are Poisson's small floating blobs, never real parts of a shape.
+MIN_PIECE_FRACTION = 0.01
+# F-score threshold of the reconstruction benchmark, a fraction of the true mesh's
+# bounding-box diagonal: 1 % is about half the spacing of a 2048-point input of a
+# unit-sphere shape, so a score near 1 needs detail finer than the input alone resolves.
+FSCORE_THRESHOLD = 0.01
+# Threads of open3d's Poisson solver: its multi-threaded reduction sums in a varying
+# order, so only 1 thread gives the same mesh bit for bit on every run (~1.3x slower).
+POISSON_THREADS = 1

@@ -4,6 +4,14 @@ Tiling rule: ceil(overlap * N / P) seeds by farthest point sampling; each patch 
 nearest points of its seed. Any point no patch contains becomes a seed of a further round
 (seeds chosen by FPS among the uncovered points), until every point is in a patch. With
 overlap = 2 each point lies in about two patches on average.
+
+Merge rule: each input point is *owned* by the patch in which it ranks nearest to the
+seed (deepest inside), and only the owner's r outputs of that point are kept, so every
+point contributes exactly r candidates, all from a patch that saw it from the inside.
+The pooled candidates are then reduced by farthest point sampling to the exact count.
+Pooling every patch's outputs instead lets FPS, which always picks the most isolated
+candidates first, collect the strays that patches produce at their rims: on the val
+meshes that doubled the Chamfer distance (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -59,6 +67,25 @@ def extract_patches(points: np.ndarray, patch_size: int, *, overlap: float = def
         all_seeds.append(extra)
         all_patches.append(more)
     return Tiling(np.concatenate(all_seeds), np.concatenate(all_patches))
+
+
+def assign_owners(tiling: Tiling, n: int) -> np.ndarray:
+    """Which patch row owns each point: ``(S, P) bool``, exactly one True per point.
+
+    A point's owner is the patch where its rank (distance order from the seed) is lowest;
+    ties go to the earlier patch. Repeated entries of a padded patch are owned once.
+    """
+    s, p = tiling.patches.shape
+    idx = tiling.patches.ravel()
+    rank = np.tile(np.arange(p), s)
+    order = np.lexsort((np.arange(s * p), rank, idx))
+    first = np.ones(len(order), bool)
+    first[1:] = idx[order][1:] != idx[order][:-1]
+    owned = np.zeros(s * p, bool)
+    owned[order[first]] = True
+    if first.sum() != n:
+        raise ValueError(f"tiling covers {first.sum()} of {n} points")
+    return owned.reshape(s, p)
 
 
 def order_patch_fps(patch: np.ndarray) -> np.ndarray:

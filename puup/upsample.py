@@ -13,7 +13,7 @@ from puup import defaults
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.tiling import extract_patches, merge_patches, order_patch_fps
+from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
 RATE_TOLERANCE = 1e-9
@@ -91,18 +91,25 @@ def upsample_pass(
     """
     t0 = time.perf_counter()
     tiling = extract_patches(points, model.patch_size, start=start)
+    owned = assign_owners(tiling, len(points))
     total = len(tiling.patches)
-    outputs = np.empty((total, model.rate * model.patch_size, 3), np.float64)
+    r = model.rate
+    candidates = np.empty((r * len(points), 3), np.float64)
+    filled = 0
     for lo in range(0, total, batch_size):
         rows = tiling.patches[lo : lo + batch_size]
         norm = normalise_patches(points[rows])
-        ordered = np.stack([p[order_patch_fps(p)] for p in norm.points])
-        out = model.run(ordered)
-        outputs[lo : lo + len(rows)] = denormalise_patches(out, norm.centers, norm.scales)
+        orders = [order_patch_fps(p) for p in norm.points]
+        ordered = np.stack([p[o] for p, o in zip(norm.points, orders)])
+        out = denormalise_patches(model.run(ordered), norm.centers, norm.scales)  # (b, r * P, 3)
+        # output row j * P + i comes from ordered input i; keep the rows of owned points
+        keep = np.stack([np.tile(owned[lo + k][o], r) for k, o in enumerate(orders)])
+        kept = out[keep]
+        candidates[filled : filled + len(kept)] = kept
+        filled += len(kept)
         if on_batch is not None:
             on_batch(min(lo + batch_size, total), total)
-    candidates = outputs.reshape(-1, 3)
-    merged = merge_patches(candidates, n_out, start=0)
+    merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     cov = tiling.coverage
     stats = PassStats(len(points), n_out, total, len(candidates), float(cov.mean()), time.perf_counter() - t0)
     return merged, stats

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from puup.tiling import extract_patches, merge_patches, order_patch_fps
+from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 
 def cloud(n, seed=0):
@@ -69,3 +69,23 @@ def test_merge_returns_exact_count_of_distinct_candidates(m, count):
 def test_merge_rejects_too_many():
     with pytest.raises(ValueError, match=r"count must be in \[1, 10\], got 11"):
         merge_patches(np.zeros((10, 3)), 11)
+
+
+@pytest.mark.parametrize("n,p", [(20, 64), (64, 64), (1000, 64), (5000, 256)])
+def test_each_point_owned_exactly_once(n, p):
+    t = extract_patches(cloud(n, 9), p)
+    owned = assign_owners(t, n)
+    assert owned.shape == t.patches.shape
+    assert np.array_equal(np.sort(t.patches[owned]), np.arange(n))
+
+
+def test_owner_is_the_patch_where_the_point_ranks_nearest_the_seed():
+    t = extract_patches(cloud(3000, 10), 128)
+    owned = assign_owners(t, 3000)
+    rank_of = {}
+    for s, row in enumerate(t.patches):
+        for k, i in enumerate(row):
+            rank_of[i] = min(rank_of.get(i, k), k)
+    for s, row in enumerate(t.patches[:20]):
+        for k in np.flatnonzero(owned[s]):
+            assert k == rank_of[row[k]]

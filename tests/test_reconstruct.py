@@ -1,0 +1,422 @@
+"""puup.reconstruct: normals, orientation and its fallback, Poisson, trimming, pieces, writing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from puup import reconstruct as rc
+from puup.errors import InputError, PuupError
+from puup.io import read_mesh, write_points
+from conftest import assert_close
+
+# Octree depth of the tests: 6 resolves a unit sphere to ~3 % and runs in a fraction of a second.
+DEPTH = 6
+
+
+def sphere_points(n: int = 3000, seed: int = 0) -> np.ndarray:
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def plane_points(n: int = 2000, seed: int = 0) -> np.ndarray:
+    """Exactly planar (z = 0): open3d's tangent-plane orientation raises on these."""
+    xy = np.random.default_rng(seed).random((n, 2))
+    return np.c_[xy, np.zeros(n)]
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Volume enclosed by a closed mesh, positive when its faces wind outwards."""
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6)
+
+
+TETRA_V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
+TETRA_F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int64)
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh():
+    """The sphere reconstructed with estimated normals and no trimming (shared by tests)."""
+    return rc.reconstruct_points(sphere_points(), depth=DEPTH, trim_quantile=0)
+
+
+# ----------------------------------------------------------------------------- the pipeline
+
+
+def test_sphere_gives_a_closed_outward_mesh_near_the_sphere(sphere_mesh):
+    r = sphere_mesh
+    assert len(r.vertices) > 500 and len(r.faces) > 1000
+    assert r.watertight
+    assert (r.normals, r.orientation, r.orientation_note) == ("estimated", "tangent-plane", None)
+    assert r.trimmed_vertices == 0 and r.poisson_vertices == len(r.vertices)
+    radius = np.linalg.norm(r.vertices, axis=1)
+    assert np.abs(radius - 1).max() < 0.05
+    assert signed_volume(r.vertices, r.faces) == pytest.approx(4 / 3 * np.pi, rel=0.05)
+    assert set(r.seconds) == {"normals", "orient", "poisson", "trim", "clean"}
+
+
+def test_trim_quantile_removes_that_fraction_of_vertices(sphere_mesh):
+    trimmed = rc.reconstruct_points(sphere_points(), depth=DEPTH, trim_quantile=0.1)
+    assert trimmed.poisson_vertices == sphere_mesh.poisson_vertices  # same Poisson surface (1 thread)
+    assert len(trimmed.vertices) < len(sphere_mesh.vertices)
+    assert trimmed.trimmed_vertices == pytest.approx(0.1 * trimmed.poisson_vertices, rel=0.1)
+    assert not trimmed.watertight  # trimming a closed surface opens holes
+
+
+def test_kept_normals_are_used_as_given():
+    points = sphere_points()
+    outward = rc.reconstruct_points(points, normals=points, depth=DEPTH, trim_quantile=0)
+    inward = rc.reconstruct_points(points, normals=-points, depth=DEPTH, trim_quantile=0)
+    assert (outward.normals, outward.orientation) == ("file", "file")
+    assert "normals" not in outward.seconds and "orient" not in outward.seconds
+    assert signed_volume(outward.vertices, outward.faces) > 0
+    assert signed_volume(inward.vertices, inward.faces) < 0  # kept, not re-oriented
+
+
+def test_val_mesh_reconstruction_lies_on_the_true_surface(shared_data):
+    from puup.metrics import point_to_surface
+    from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
+
+    mesh = read_mesh(shared_data / "meshes" / "val" / "knight.off")
+    vertices = normalise_mesh_vertices(mesh.vertices)
+    points = sample_poisson_disk(vertices, mesh.faces, 3000, rng=np.random.default_rng(0))
+    # orient_k 15: with 100 the graph bridges the knight's thin parts and the head flips
+    # inside out (a bubble 0.2 off the surface); see the report of issue 5.
+    r = rc.reconstruct_points(points, depth=7, orient_k=15)
+    assert len(r.faces) > 1000
+    distance = point_to_surface(r.vertices, (vertices, mesh.faces))
+    assert np.median(distance) < 0.005 and np.percentile(distance, 99) < 0.05
+
+
+def test_reconstruct_points_is_bit_reproducible():
+    a = rc.reconstruct_points(sphere_points(), depth=DEPTH)
+    b = rc.reconstruct_points(sphere_points(), depth=DEPTH)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+
+
+def test_on_stage_announces_every_stage():
+    stages = []
+    rc.reconstruct_points(sphere_points(), depth=DEPTH, on_stage=stages.append)
+    assert [s.split(" ")[0] for s in stages] == ["estimating", "orienting", "Poisson", "trimming", "removing"]
+
+
+def test_trimming_everything_is_a_runtime_error(monkeypatch):
+    # Real densities tie at their maximum, so no quantile < 1 empties a sphere: fake it.
+    monkeypatch.setattr(rc, "trim_low_density", lambda v, f, d, quantile: (v[:0], f[:0]))
+    with pytest.raises(PuupError, match="--trim-quantile 0.5 removed the whole surface; lower it or pass 0"):
+        rc.reconstruct_points(sphere_points(), depth=DEPTH, trim_quantile=0.5)
+
+
+# ----------------------------------------------------------------------------- input checks
+
+
+@pytest.mark.parametrize(
+    ("points", "match"),
+    [
+        (sphere_points(50), "has 50 finite points; Poisson reconstruction needs at least 100"),
+        (np.ones((500, 3)), "all 500 points are at one location"),
+        (np.outer(np.linspace(0, 1, 500), [1.0, 2.0, 3.0]) + 1, "all 500 points are collinear"),
+    ],
+)
+def test_clouds_without_a_surface_are_rejected(points, match):
+    with pytest.raises(InputError, match=match):
+        rc.check_surface_points(points)
+    with pytest.raises(InputError, match=match):
+        rc.reconstruct_points(points, depth=DEPTH)
+
+
+def test_planar_points_are_a_surface():
+    extents = rc.check_surface_points(plane_points())
+    assert extents.shape == (3,) and extents[2] < 1e-9 < extents[1]
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"depth": 0}, "--depth must be an integer in 1..12, got 0"),
+        ({"depth": 13}, "--depth must be an integer in 1..12, got 13"),
+        ({"depth": 7.5}, "--depth must be an integer"),
+        ({"scale": 0.9}, r"--scale must be a number >= 1"),
+        ({"trim_quantile": 1.0}, r"--trim-quantile must be in \[0, 1\)"),
+        ({"trim_quantile": -0.1}, r"--trim-quantile must be in \[0, 1\)"),
+        ({"orient_k": 2}, "--orient-k must be an integer >= 3, got 2"),
+        ({"threads": 0}, "--threads must be an integer >= 1, got 0"),
+    ],
+)
+def test_bad_options_name_the_option(options, match):
+    with pytest.raises(InputError, match=match):
+        rc.validate_poisson_options(**options)
+    with pytest.raises(InputError, match=match):
+        rc.reconstruct_points(sphere_points(), **options)
+
+
+@pytest.mark.parametrize(
+    ("points", "error", "match"),
+    [
+        ([[0.0, 0.0, 0.0]], TypeError, "points must be a numpy array, got list"),
+        (np.zeros((10, 2)), ValueError, r"points must have shape \(N, 3\), got \(10, 2\)"),
+        (np.array([[0, 0, np.nan]] * 200), ValueError, "points has 200 non-finite rows"),
+        (np.zeros((10, 3), dtype=bool), TypeError, "points must be a float array, got dtype bool"),
+    ],
+)
+def test_bad_arrays_raise(points, error, match):
+    with pytest.raises(error, match=match):
+        rc.reconstruct_points(points)
+
+
+def test_kept_normals_must_match_points():
+    with pytest.raises(ValueError, match=r"normals must have the shape of points \(3000, 3\), got \(10, 3\)"):
+        rc.reconstruct_points(sphere_points(), normals=np.ones((10, 3)))
+
+
+# ----------------------------------------------------------------------------- normals
+
+
+def test_median_spacing_of_a_grid_is_its_step():
+    grid = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0), [0.0]), axis=-1).reshape(-1, 3) * 0.5
+    assert rc.median_spacing(grid) == pytest.approx(0.5)
+    assert rc.median_spacing(np.vstack([grid, grid])) == pytest.approx(0.5)  # duplicates ignored
+    assert rc.median_spacing(np.ones((4, 3))) == 0.0
+    with pytest.raises(ValueError, match="at least 2 rows"):
+        rc.median_spacing(np.ones((1, 3)))
+
+
+def test_estimated_normals_are_perpendicular_to_the_surface():
+    points = sphere_points()
+    normals = rc.estimate_normals(points)
+    assert normals.shape == (3000, 3) and normals.dtype == np.float64
+    assert_close(np.linalg.norm(normals, axis=1), np.ones(3000), atol=1e-9)
+    assert np.abs(np.einsum("ij,ij->i", normals, points)).min() > 0.98
+    flat = rc.estimate_normals(plane_points())
+    assert np.abs(flat[:, 2]).min() > 0.999
+
+
+@pytest.mark.parametrize(("options", "match"), [({"k": 2}, "k must be >= 3"), ({"radius_spacings": 0}, "radius_spacings must be > 0")])
+def test_estimate_normals_options(options, match):
+    with pytest.raises(ValueError, match=match):
+        rc.estimate_normals(sphere_points(), **options)
+
+
+def test_orientation_propagates_outwards_on_a_sphere():
+    points = sphere_points()
+    flips = np.where(np.random.default_rng(1).random(3000) < 0.5, -1.0, 1.0)[:, None]
+    oriented = rc.orient_normals(points, points * flips)
+    assert oriented.method == "tangent-plane" and oriented.note is None
+    assert (np.einsum("ij,ij->i", oriented.normals, points) > 0).all()
+
+
+def test_orientation_falls_back_to_the_thin_axis_on_a_planar_cloud():
+    points = plane_points()
+    flips = np.where(np.random.default_rng(1).random(len(points)) < 0.5, -1.0, 1.0)[:, None]
+    oriented = rc.orient_normals(points, np.array([[0.0, 0.0, 1.0]]) * flips)
+    assert oriented.method == "fallback-axis"
+    assert oriented.note.startswith("tangent-plane orientation failed (")
+    assert oriented.note.endswith("normals point along the flat cloud's thinnest axis instead")
+    assert_close(oriented.normals, np.tile([0.0, 0.0, 1.0], (len(points), 1)))
+
+
+def test_fallback_points_away_from_the_centroid_for_solid_clouds():
+    points = sphere_points() * 2 + 5
+    flips = np.where(np.random.default_rng(2).random(3000) < 0.5, -1.0, 1.0)[:, None]
+    oriented = rc.orient_normals_fallback(points, (points - 5) / 2 * flips)
+    assert oriented.method == "fallback-centroid" and oriented.note is None
+    assert_close(oriented.normals, (points - 5) / 2, atol=1e-12)
+
+
+def test_orient_k_is_checked():
+    with pytest.raises(InputError, match="--orient-k must be >= 3, got 1"):
+        rc.orient_normals(sphere_points(), sphere_points(), k=1)
+
+
+# ----------------------------------------------------------------------------- mesh operations
+
+
+def test_keep_vertices_drops_faces_and_reindexes():
+    vertices = np.arange(15, dtype=np.float64).reshape(5, 3)
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4]])
+    v, f = rc.keep_vertices(vertices, faces, np.array([True, True, True, True, False]))
+    assert_close(v, vertices[:4])
+    assert_close(f, np.array([[0, 1, 2], [1, 3, 2]]))
+    v, f = rc.keep_vertices(vertices, faces, np.array([False, True, True, True, True]))
+    assert_close(v, vertices[1:])  # vertex 0 gone, the rest shift down
+    assert_close(f, np.array([[0, 2, 1], [1, 2, 3]]))
+    with pytest.raises(ValueError, match=r"keep must have shape \(5,\), got \(4,\)"):
+        rc.keep_vertices(vertices, faces, np.ones(4, bool))
+
+
+def test_trim_low_density_removes_the_lowest_quantile():
+    vertices = np.arange(15, dtype=np.float64).reshape(5, 3)
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4]])
+    densities = np.array([5.0, 6, 7, 8, 1])
+    v, f = rc.trim_low_density(vertices, faces, densities, quantile=0.2)
+    assert len(v) == 4 and len(f) == 2
+    v, f = rc.trim_low_density(vertices, faces, densities, quantile=0)
+    assert len(v) == 5 and len(f) == 3
+    with pytest.raises(ValueError, match=r"densities must have shape \(5,\)"):
+        rc.trim_low_density(vertices, faces, densities[:3], quantile=0.2)
+    with pytest.raises(InputError, match="--trim-quantile must be in"):
+        rc.trim_low_density(vertices, faces, densities, quantile=1.5)
+
+
+def test_small_pieces_are_removed_by_area():
+    big = (TETRA_V * 10, TETRA_F)
+    small = (TETRA_V + 20, TETRA_F + 4)
+    vertices = np.vstack([big[0], small[0]])
+    faces = np.vstack([big[1], small[1]])
+    assert_close(rc.mesh_pieces(vertices, faces), np.array([0, 0, 0, 0, 1, 1, 1, 1]))
+    v, f, removed = rc.remove_small_pieces(vertices, faces, min_fraction=0.5)
+    assert removed == 1
+    assert_close(v, TETRA_V * 10)
+    assert_close(f, TETRA_F)
+    v, f, removed = rc.remove_small_pieces(vertices, faces, min_fraction=0.001)
+    assert removed == 0 and len(f) == 8
+    with pytest.raises(ValueError, match="min_fraction must be in"):
+        rc.remove_small_pieces(vertices, faces, min_fraction=2)
+
+
+def test_watertight_hand_cases():
+    assert rc.is_watertight(TETRA_F) and rc.is_watertight_naive(TETRA_F)
+    assert not rc.is_watertight(TETRA_F[:3]) and not rc.is_watertight_naive(TETRA_F[:3])
+    doubled = np.vstack([TETRA_F, TETRA_F[:1]])  # one edge shared by three faces
+    assert not rc.is_watertight(doubled) and not rc.is_watertight_naive(doubled)
+    assert not rc.is_watertight(np.zeros((0, 3), int)) and not rc.is_watertight_naive(np.zeros((0, 3), int))
+    with pytest.raises(ValueError, match=r"faces must have shape \(F, 3\)"):
+        rc.is_watertight(np.zeros((4, 4), int))
+
+
+@pytest.mark.parametrize("quantile", [0.0, 0.02, 0.2])
+def test_watertight_matches_the_naive_reference(sphere_mesh, quantile):
+    r = sphere_mesh
+    densities = np.random.default_rng(0).random(len(r.vertices))
+    _, faces = rc.trim_low_density(r.vertices, r.faces, densities, quantile=quantile)
+    assert rc.is_watertight(faces) == rc.is_watertight_naive(faces) == (quantile == 0)
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".stl", ".PLY"])
+def test_write_mesh_by_extension_reads_back(tmp_path, sphere_mesh, suffix):
+    r = sphere_mesh
+    path = rc.write_mesh(tmp_path / f"m{suffix}", r.vertices, r.faces)
+    back = read_mesh(path)  # open3d may renumber vertices (OBJ), and merges STL's copies
+    assert len(back.faces) == len(r.faces) and len(back.vertices) == len(r.vertices)
+    exact = suffix.lower() != ".stl"  # PLY doubles and OBJ's 17 digits; STL stores float32
+    assert_close(back.vertices[back.faces], r.vertices[r.faces], atol=0 if exact else 1e-6)
+    if suffix == ".obj":
+        lines = path.read_text().splitlines()
+        assert_close(np.array([[float(x) for x in l.split()[1:]] for l in lines if l.startswith("v ")]), r.vertices)
+        assert_close(np.array([[int(x) for x in l.split()[1:]] for l in lines if l.startswith("f ")]), r.faces + 1)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_write_mesh_refuses_to_overwrite_without_force(tmp_path):
+    path = tmp_path / "m.ply"
+    path.write_bytes(b"old")
+    with pytest.raises(InputError, match="exists; pass --force"):
+        rc.write_mesh(path, TETRA_V, TETRA_F)
+    assert path.read_bytes() == b"old"
+    rc.write_mesh(path, TETRA_V, TETRA_F, force=True)
+    assert len(read_mesh(path).faces) == 4
+
+
+@pytest.mark.parametrize(
+    ("name", "match"),
+    [("m.off", r"extension '\.off'; give a mesh file name ending in \.ply, \.obj, \.stl"), ("m", "has no extension"),
+     ("missing/m.ply", "output folder .*missing does not exist")],
+)
+def test_write_mesh_bad_targets(tmp_path, name, match):
+    with pytest.raises(InputError, match=match):
+        rc.write_mesh(tmp_path / name, TETRA_V, TETRA_F)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_mesh_to_a_directory_is_refused(tmp_path):
+    (tmp_path / "d.ply").mkdir()
+    with pytest.raises(InputError, match="is a directory"):
+        rc.write_mesh(tmp_path / "d.ply", TETRA_V, TETRA_F)
+
+
+def test_write_mesh_bad_arrays(tmp_path):
+    with pytest.raises(ValueError, match="faces is empty"):
+        rc.write_mesh(tmp_path / "m.ply", TETRA_V, np.zeros((0, 3), int))
+    with pytest.raises(ValueError, match=r"faces index vertices 0\.\.3, got 1\.\.4"):
+        rc.write_mesh(tmp_path / "m.ply", TETRA_V, TETRA_F + 1)
+    with pytest.raises(ValueError, match="vertices must be finite"):
+        rc.write_mesh(tmp_path / "m.ply", TETRA_V * np.nan, TETRA_F)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, monkeypatch, existing):
+    path = tmp_path / "m.ply"
+    if existing:
+        path.write_bytes(b"old")
+
+    def broken_writer(vertices, faces):
+        def write(file):
+            file.write(b"ply\npartial")
+            raise OSError("disk full")
+
+        return write
+
+    monkeypatch.setattr(rc, "_ply_mesh_writer", broken_writer)
+    with pytest.raises(OSError, match="disk full"):
+        rc.write_mesh(path, TETRA_V, TETRA_F, force=True)
+    assert [p.name for p in tmp_path.iterdir()] == (["m.ply"] if existing else [])
+    if existing:
+        assert path.read_bytes() == b"old"
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def test_mesh_files_are_not_point_clouds(tmp_path):
+    ply_mesh = rc.write_mesh(tmp_path / "tetra.ply", TETRA_V, TETRA_F)
+    with pytest.raises(InputError, match=r"tetra\.ply looks like a mesh \(4 faces\); give a point cloud"):
+        rc.check_point_input(ply_mesh)
+    obj = rc.write_mesh(tmp_path / "tetra.obj", TETRA_V, TETRA_F)
+    with pytest.raises(InputError, match=r"tetra\.obj looks like a mesh \(4 faces\); give a point cloud"):
+        rc.check_point_input(obj)
+    cloud = write_points(tmp_path / "cloud.ply", sphere_points(200))
+    rc.check_point_input(cloud)  # a PLY of vertices only is a point cloud
+    with pytest.raises(InputError, match="does not exist"):
+        rc.check_point_input(tmp_path / "nope.xyz")
+    with pytest.raises(InputError, match="is a directory"):
+        rc.check_point_input(tmp_path)
+
+
+def test_default_mesh_path():
+    assert rc.default_mesh_path("a/scan_x4.pcd").as_posix() == "a/scan_x4_mesh.ply"
+
+
+def test_reconstruct_file_is_bit_reproducible_and_summarises(tmp_path):
+    src = write_points(tmp_path / "s.xyz", sphere_points())
+    one = rc.reconstruct_file(src, tmp_path / "one.ply", depth=DEPTH)
+    two = rc.reconstruct_file(src, tmp_path / "two.ply", depth=DEPTH)
+    assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "two.ply").read_bytes()
+    assert one.input_points == 3000 and one.dropped_nonfinite == 0
+    assert one.summary().startswith(f"Wrote {tmp_path / 'one.ply'} (")
+    assert one.summary().endswith(" s)") and "not watertight" in one.summary()
+    info = two.as_dict()
+    assert info["faces"] == len(two.reconstruction.faces) and set(info["stage_seconds"]) >= {"poisson", "write"}
+
+
+def test_reconstruct_file_keeps_file_normals(tmp_path):
+    points = sphere_points()
+    src = write_points(tmp_path / "n.ply", points, attributes={"normals": points})
+    result = rc.reconstruct_file(src, tmp_path / "n_mesh.ply", normals="keep", depth=DEPTH, trim_quantile=0)
+    assert result.reconstruction.normals == "file" and result.reconstruction.watertight
+    with pytest.raises(InputError, match="has no normals; use --normals estimate"):
+        rc.reconstruct_file(write_points(tmp_path / "p.xyz", points), tmp_path / "p.ply", normals="keep")
+    bad = points.copy()
+    bad[:7] = 0
+    src = write_points(tmp_path / "z.ply", points, attributes={"normals": bad})
+    with pytest.raises(InputError, match="has 7 zero or non-finite normals"):
+        rc.reconstruct_file(src, tmp_path / "z_mesh.ply", normals="keep")
+
+
+def test_reconstruct_file_suggests_the_normals_mode(tmp_path):
+    with pytest.raises(InputError, match="--normals must be one of estimate, keep, got 'kep'; did you mean 'keep'"):
+        rc.reconstruct_file(tmp_path / "x.xyz", normals="kep")

@@ -1,0 +1,93 @@
+"""End to end: a tiny training run through `puup train`, export, then `puup upsample --model`."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("torch")
+
+from puup.cli import app  # noqa: E402
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def mesh_folders(tmp_path_factory):
+    from puup._open3d import import_open3d
+
+    o3d = import_open3d()
+    root = tmp_path_factory.mktemp("meshes")
+    (root / "train").mkdir()
+    (root / "val").mkdir()
+    o3d.io.write_triangle_mesh(str(root / "train" / "sphere.ply"), o3d.geometry.TriangleMesh.create_sphere(1.0, 30))
+    o3d.io.write_triangle_mesh(str(root / "train" / "torus.obj"), o3d.geometry.TriangleMesh.create_torus(1.0, 0.4, 40, 20))
+    (root / "train" / "broken.off").write_text("OFF\nnot a mesh\n")
+    o3d.io.write_triangle_mesh(str(root / "val" / "box.ply"), o3d.geometry.TriangleMesh.create_box().subdivide_midpoint(3))
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained_run(mesh_folders, tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    args = ["train", str(mesh_folders / "train"), "--runs", str(runs), "--name", "tiny", "--steps", "2",
+            "--batch-size", "2", "--patches-per-mesh", "3", "--quiet", "--seed", "1"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.stderr + str(res.exception)
+    return runs / "tiny", res, args
+
+
+def test_train_writes_run_folder_and_model(trained_run):
+    run, res, _ = trained_run
+    assert res.stdout.strip() == str(run / "model.onnx")
+    for name in ("config.json", "log.jsonl", "last.pt", "best.pt", "model.onnx"):
+        assert (run / name).is_file(), name
+    val = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if "val_cd" in line]
+    assert val and np.isfinite(val[-1]["val_cd"]) and val[-1]["step"] == 2
+
+
+def test_exported_model_carries_provenance(trained_run):
+    from puup.model import Model
+
+    run, _, _ = trained_run
+    meta = Model(run / "model.onnx").info.metadata
+    assert meta["training"]["recipe"] == "fast" and meta["training"]["steps"] == 2
+    assert meta["training"]["patches"] == 6  # 3 per readable mesh; broken.off skipped
+    assert "val_cd" in meta["metrics"]
+
+
+def test_upsample_with_trained_model_needs_no_other_flag(trained_run, tmp_path):
+    run, _, _ = trained_run
+    pts = np.random.default_rng(0).normal(size=(700, 3))
+    src = tmp_path / "s.xyz"
+    np.savetxt(src, pts / np.linalg.norm(pts, axis=1, keepdims=True))
+    res = runner.invoke(app, ["upsample", str(src), "--model", str(run / "model.onnx"), "-q"])
+    assert res.exit_code == 0, res.stderr
+    assert len(np.loadtxt(tmp_path / "s_x4.xyz")) == 2800
+
+
+def test_resume_continues_from_last_step(trained_run):
+    run, _, args = trained_run
+    more = [a if a != "2" else "3" for a in args] + ["--resume"]
+    res = runner.invoke(app, more)
+    assert res.exit_code == 0, res.stderr
+    import torch
+
+    assert torch.load(run / "last.pt", weights_only=False)["step"] == 3
+
+
+def test_existing_run_without_resume_exits_2(trained_run):
+    _, _, args = trained_run
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "pass --resume" in res.stderr
+
+
+def test_train_rejects_missing_folder(tmp_path):
+    res = runner.invoke(app, ["train", str(tmp_path / "nope")])
+    assert res.exit_code == 2 and "is not a folder" in res.stderr
+
+
+def test_train_rejects_unknown_config(mesh_folders, tmp_path):
+    res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--config", "huge", "--runs", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown config 'huge'" in res.stderr

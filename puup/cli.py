@@ -88,10 +88,18 @@ def upsample(
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the FPS start points; same seed, same output.", rich_help_panel=MODEL_PANEL),
     output: Optional[Path] = typer.Option(
-        None, "--output", "-o", help="Output file; the extension picks the format [default: INPUT_x<rate> beside the input].",
+        None, "--output", "-o", help="Output file; the extension picks the format \\[default: INPUT_x<rate> beside the input].",
         rich_help_panel=OUTPUT_PANEL, show_default=False,
     ),
     force: bool = typer.Option(False, "--force", "-f", help="Overwrite the output if it exists.", rich_help_panel=OUTPUT_PANEL),
+    xyz_only: bool = typer.Option(
+        False, "--xyz-only", help="Write coordinates only; by default colours, intensity and normals are carried from the nearest input point.",
+        rich_help_panel=OUTPUT_PANEL,
+    ),
+    reconstruct: bool = typer.Option(
+        False, "--reconstruct", help="Then mesh the output as `puup reconstruct` does (writes OUTPUT_mesh.ply).",
+        rich_help_panel=OUTPUT_PANEL,
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=OUTPUT_PANEL),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout instead of the path.", rich_help_panel=OUTPUT_PANEL),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
@@ -105,7 +113,7 @@ def upsample(
 
     from puup.io import point_format, read_points, write_points
     from puup.model import Model
-    from puup.upsample import plan_passes, upsample_points
+    from puup.upsample import carry_attributes, plan_passes, upsample_points
 
     with handle_errors(verbose):
         t0 = time.perf_counter()
@@ -119,6 +127,10 @@ def upsample(
         out_path = output if output is not None else _default_output(input, total_rate)
         if out_path.exists() and not force:
             raise InputError(f"{out_path} exists; pass --force to overwrite or choose another -o")
+        if reconstruct:
+            from puup.reconstruct import check_mesh_output, default_mesh_path
+
+            check_mesh_output(default_mesh_path(out_path), force=force)
         if cloud.n_dropped and not quiet:
             err_console.print(f"[yellow]Warning:[/yellow] dropped {cloud.n_dropped:,} points with non-finite coordinates")
         progress, task = None, None
@@ -145,22 +157,32 @@ def upsample(
         finally:
             if progress is not None:
                 progress.stop()
-        written = write_points(out_path, result.points, force=force)
+        attributes = {} if xyz_only else carry_attributes(cloud.points, cloud.attributes, result.points)
+        written = write_points(out_path, result.points, attributes=attributes, force=force)
         seconds = time.perf_counter() - t0
         passes = " then ".join(f"x{net.rate} ({p.patches:,} patches)" for p in result.passes)
         if as_json:
             print_json({
                 "output": str(written), "input_points": len(cloud.points), "dropped_nonfinite": cloud.n_dropped,
                 "output_points": len(result.points), "rate": total_rate, "model": str(net.path), "seconds": seconds,
-                "passes": [vars(p) for p in result.passes],
+                "passes": [vars(p) for p in result.passes], "attributes": sorted(attributes),
             })
         else:
             sys.stdout.write(f"{written}\n")
         if not quiet:
             err_console.print(
                 f"Wrote {written} ({len(result.points):,} points = x{_format_rate(total_rate)} of {len(cloud.points):,}; "
-                f"{passes}, FPS to {len(result.points):,}; {seconds:.1f} s) -> puup reconstruct {written}"
+                f"{passes}, FPS to {len(result.points):,}; {seconds:.1f} s)"
+                + ("" if reconstruct else f" -> puup reconstruct {written}")
             )
+        if reconstruct:
+            from puup.reconstruct import reconstruct_file
+
+            mesh = reconstruct_file(written, force=force)
+            if not as_json:
+                sys.stdout.write(f"{mesh.path}\n")
+            if not quiet:
+                err_console.print(mesh.summary())
 
 
 @app.command(no_args_is_help=False)

@@ -72,10 +72,10 @@ POISSON_SCALE = 1.1
 # and open boundaries); 0 disables trimming.
 TRIM_QUANTILE = 0.01
 # Neighbours in the Riemannian graph along which normal orientation is propagated
-# (open3d's orient_normals_consistent_tangent_plane k), issue 5's value. Caution: on the
-# val meshes k = 15 gives higher F-scores (mean 0.79 vs 0.67 from 2048 points, 0.99 vs
-# 0.80 from 8192, depth 8): a 100-neighbour graph bridges thin parts and flips them.
-ORIENT_K = 100
+# (open3d's orient_normals_consistent_tangent_plane k). Issue 5 suggested 100, but on the
+# val meshes k = 15 gives far higher F-scores (mean 0.79 vs 0.67 from 2048 points, 0.99
+# vs 0.80 from 8192, depth 8): a 100-neighbour graph bridges thin parts and flips them.
+ORIENT_K = 15
 # Neighbours whose covariance gives each estimated normal (PCA plane fit): 30 averages
 # out 1 % noise and stays local on 2048-point shapes.
 NORMAL_K = 30

@@ -115,6 +115,23 @@ def upsample_pass(
     return merged, stats
 
 
+def carry_attributes(source: np.ndarray, attributes: dict[str, np.ndarray], points: np.ndarray) -> dict[str, np.ndarray]:
+    """Give each new point the attributes of its nearest source point.
+
+    source: (N, 3) float64 input points, attributes: per-point arrays aligned with source
+    (colors (N, 3) uint8, intensity (N,), normals (N, 3) ...), points: (M, 3) float64.
+    Returns the same keys with (M, ...) arrays of the same dtypes. Nearest-neighbour
+    transfer keeps colours and intensities exactly as measured (no blending across an
+    edge) and normals from the closest real surface sample.
+    """
+    if not attributes:
+        return {}
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(source).query(points, k=1)[1]
+    return {name: np.asarray(values)[nearest] for name, values in attributes.items()}
+
+
 def upsample_points(
     points: np.ndarray,
     model: Model,

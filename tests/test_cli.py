@@ -176,3 +176,41 @@ def test_runtime_never_imports_torch():
     code = "import puup.cli, puup.upsample, puup.io, puup.model, sys; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_output_identical_across_thread_counts(cloud, tmp_path):
+    outs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"t{threads}.ply"
+        res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out), "--threads", threads, "-q"])
+        assert res.exit_code == 0, res.stderr
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+
+
+def test_reconstruct_flag_writes_mesh_too(cloud):
+    res = runner.invoke(app, ["upsample", str(cloud), "--reconstruct", "-q"])
+    assert res.exit_code == 0, res.stderr
+    paths = res.stdout.split()
+    assert paths == [str(cloud.with_name("scan_x4.xyz")), str(cloud.with_name("scan_x4_mesh.ply"))]
+    from puup.io import read_mesh
+
+    assert len(read_mesh(paths[1]).faces) > 100
+
+
+def test_attributes_carried_unless_xyz_only(tmp_path):
+    from puup.io import read_points, write_points
+
+    pts = sphere(400)
+    colors = (np.abs(pts) * 255).astype(np.uint8)
+    src = write_points(tmp_path / "c.ply", pts, attributes={"colors": colors})
+    res = runner.invoke(app, ["upsample", str(src), "-q"])
+    assert res.exit_code == 0, res.stderr
+    out = read_points(tmp_path / "c_x4.ply")
+    assert out.attributes["colors"].shape == (1600, 3)
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(pts).query(out.points)[1]
+    assert np.array_equal(out.attributes["colors"], colors[nearest])
+    res = runner.invoke(app, ["upsample", str(src), "--xyz-only", "-o", str(tmp_path / "bare.ply"), "-q"])
+    assert res.exit_code == 0 and read_points(tmp_path / "bare.ply").attributes == {}

@@ -79,3 +79,15 @@ def test_upsample_rejects_coincident_points(tiny_model):
     _, path = tiny_model
     with pytest.raises(InputError, match="all points are at one location"):
         upsample_points(np.ones((50, 3)), Model(path))
+
+
+def test_carry_attributes_from_nearest_input_point():
+    from puup.upsample import carry_attributes
+
+    src = np.array([[0.0, 0, 0], [10, 0, 0]])
+    attrs = {"colors": np.array([[255, 0, 0], [0, 0, 255]], np.uint8), "intensity": np.array([1.5, 7.0], np.float32)}
+    new = np.array([[1.0, 0, 0], [9.0, 1, 0], [4.9, 0, 0]])
+    out = carry_attributes(src, attrs, new)
+    assert out["colors"].tolist() == [[255, 0, 0], [0, 0, 255], [255, 0, 0]]
+    assert out["intensity"].dtype == np.float32 and out["intensity"].tolist() == [1.5, 7.0, 1.5]
+    assert carry_attributes(src, {}, new) == {}

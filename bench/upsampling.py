@@ -1,0 +1,441 @@
+"""Upsampling benchmark (issue 3): puup against baselines on the val meshes, two protocols.
+
+Protocol A: 2048 Poisson-disk points in, 8192 Poisson-disk ground-truth points (PU-GAN's).
+Protocol B: 5000 uniform random surface points in, 20000 Poisson-disk ground truth.
+Methods (bench/baselines.py): the input itself, midpoint interpolation, Poisson
+reconstruction + Poisson-disk resampling, CGAL's EAR, and puup's model; all x4, each
+returning exactly 4 N points. Metrics (puup/metrics.py): Chamfer and Hausdorff (PU-GCN:
+each cloud in its own unit sphere, squared), point-to-surface distance pooled over all
+points, NUC pooled over shapes (the same disks for every method), seconds per shape.
+
+    python bench/upsampling.py                              # both protocols, every val mesh
+    python bench/upsampling.py --shapes ball,knight --disks 100 --out /tmp/r.json
+    python bench/upsampling.py --markdown > section.md     # the docs/benchmarks.md section
+
+stdout: one markdown table per protocol (--markdown: the whole section, with the set-up
+and checks); progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import hashlib
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NoReturn
+
+import numpy as np
+
+import baselines
+from puup import defaults, metrics
+from puup.errors import InputError
+from puup.io import MESH_SUFFIXES, read_mesh
+from puup.sampling import normalise_mesh_vertices, sample_poisson_disk, sample_surface_points
+
+ROOT = Path(__file__).resolve().parents[1]
+# The val meshes of issue 3 (the shared data folder beside the checkout).
+MESH_DIR = ROOT.parent / "shared" / "data" / "meshes" / "val"
+# Upsampling rate of every method: PU-Net's x4.
+RATE = 4
+# Methods, in table order; "input" is the reference row (N points, not 4 N).
+METHODS = ("input", "midpoint", "poisson-resample", "EAR", "puup")
+# NUC columns of the printed table (fractions of the surface area); the JSON has all of
+# defaults.NUC_P_VALUES.
+TABLE_P_VALUES = defaults.NUC_P_VALUES
+# Issue 3's checks: the metrics on which puup must beat each baseline (lower is better).
+CLAIMS = (("midpoint", ("cd", "nuc")), ("EAR", ("cd", "nuc", "p2s_mean")), ("poisson-resample", ("cd", "nuc", "p2s_mean")))
+CLAIM_NAMES = {"cd": "CD", "p2s_mean": "P2S mean"}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """``n_in`` input points drawn by ``sampler`` ("poisson" or "random"), ground truth
+    ``n_gt`` Poisson-disk points; methods output ``RATE * n_in``; ``key`` separates the
+    seeds of the protocols."""
+
+    name: str
+    title: str
+    n_in: int
+    sampler: str
+    n_gt: int
+    key: int
+
+
+PROTOCOLS = (
+    Protocol("A", "2048 Poisson-disk points → 8192", 2048, "poisson", 8192, 0),
+    Protocol("B", "5000 random points → 20000", 5000, "random", 20000, 1),
+)
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def fail(message: str) -> NoReturn:
+    """Exit 2 with ``Error: message`` on stderr (a bad option or file the user can fix)."""
+    print(f"Error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def list_meshes(folder: Path) -> list[Path]:
+    """The mesh files of ``folder``, sorted by name (the index of a shape seeds its samples)."""
+    if not folder.is_dir():
+        fail(f"mesh folder {folder} does not exist; pass --meshes DIR")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        fail(f"mesh folder {folder} has no {', '.join(MESH_SUFFIXES)} files")
+    return files
+
+
+def select_shapes(files: list[Path], names: str | None) -> list[tuple[int, Path]]:
+    """``(index in files, path)`` of the shapes named in ``names`` ("a,b": stems or file
+    names), or of all; exits 2 naming an unknown shape."""
+    if names is None:
+        return list(enumerate(files))
+    by_name = {p.stem: i for i, p in enumerate(files)} | {p.name: i for i, p in enumerate(files)}
+    chosen = []
+    for name in (n.strip() for n in names.split(",") if n.strip()):
+        if name not in by_name:
+            close = difflib.get_close_matches(name, [p.stem for p in files], n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            fail(f"--shapes: no mesh {name!r} in {files[0].parent}{hint}")
+        if by_name[name] not in chosen:
+            chosen.append(by_name[name])
+    if not chosen:
+        fail("--shapes is empty; name at least one mesh, e.g. --shapes ball")
+    return [(i, files[i]) for i in chosen]
+
+
+def protocol_samples(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, index: int, seed: int):
+    """``(input (n_in, 3), ground truth (n_gt, 3))`` float64 for one shape, drawn in that
+    order from ``default_rng([seed, index, protocol.key])``: the same with or without --shapes."""
+    rng = np.random.default_rng([seed, index, protocol.key])
+    if protocol.sampler == "poisson":
+        inp = sample_poisson_disk(vertices, faces, protocol.n_in, rng=rng)
+    else:
+        inp = sample_surface_points(vertices, faces, protocol.n_in, rng=rng).points
+    return inp, sample_poisson_disk(vertices, faces, protocol.n_gt, rng=rng)
+
+
+# ----------------------------------------------------------------------------- methods
+
+
+def make_methods(model, seed: int) -> dict:
+    """Method name -> ``f(points (N, 3) float64, n_out) -> (n_out, 3)``; None where the
+    method cannot run here (EAR without the ``cgal`` package)."""
+    from puup.upsample import upsample_points
+
+    def run_puup(points, n_out):
+        out = upsample_points(points, model, rate=n_out / len(points), seed=seed).points
+        if len(out) != n_out:
+            raise RuntimeError(f"puup returned {len(out)} points, expected {n_out}")
+        return np.asarray(out, dtype=np.float64)
+
+    def run_ear(points, n_out):
+        return baselines.ear_upsample(points, n_out, seed=seed)
+
+    return {
+        "input": lambda points, n_out: points,
+        "midpoint": lambda points, n_out: baselines.midpoint_upsample(points, n_out, seed=seed),
+        "poisson-resample": lambda points, n_out: baselines.poisson_resample(points, n_out, seed=seed),
+        "EAR": run_ear if baselines.cgal_available() else None,
+        "puup": run_puup,
+    }
+
+
+# ----------------------------------------------------------------------------- scoring
+
+
+def score_shape(pred: np.ndarray, gt: np.ndarray, mesh, *, n_disks: int, seed: int) -> dict:
+    """Metrics of one prediction: cd, hd (squared, unit-sphere), p2s distances
+    ``(N,) float64``, disk counts ``(D, P) int64`` for the pooled NUC."""
+    return {
+        "n_points": len(pred),
+        "cd": metrics.chamfer_distance(pred, gt),
+        "hd": metrics.hausdorff_distance(pred, gt),
+        "p2s": metrics.point_to_surface(pred, mesh),
+        "counts": metrics.disk_counts(pred, mesh, p_values=defaults.NUC_P_VALUES, n_disks=n_disks, seed=seed),
+    }
+
+
+def pool_method(shapes: list[dict]) -> dict:
+    """Pooled metrics of a method over shapes: CD, HD and seconds averaged over shapes,
+    P2S mean and std over all points of all shapes, NUC by the paper's formula over all
+    shapes' disks (metrics.nuc_from_counts)."""
+    p2s = np.concatenate([s["p2s"] for s in shapes])
+    nuc = metrics.nuc_from_counts([s["counts"] for s in shapes], [s["n_points"] for s in shapes], defaults.NUC_P_VALUES)
+    return {
+        "cd": float(np.mean([s["cd"] for s in shapes])),
+        "hd": float(np.mean([s["hd"] for s in shapes])),
+        "p2s_mean": float(p2s.mean()),
+        "p2s_std": float(p2s.std()),
+        "nuc": {_p_label(p): float(v) for p, v in zip(defaults.NUC_P_VALUES, nuc)},
+        "seconds": float(np.mean([s["seconds"] for s in shapes])),
+    }
+
+
+def _p_label(p: float) -> str:
+    return f"{p * 100:g}%"
+
+
+def run_protocol(protocol: Protocol, shapes, methods: dict, *, n_disks: int, seed: int, log) -> dict:
+    """Every method on every shape of one protocol; returns the JSON-ready results."""
+    per_method: dict[str, list[dict]] = {m: [] for m in methods}
+    for index, path in shapes:
+        mesh_file = read_mesh(path)
+        vertices = normalise_mesh_vertices(mesh_file.vertices)
+        mesh = (vertices, mesh_file.faces)
+        inp, gt = protocol_samples(vertices, mesh_file.faces, protocol, index, seed)
+        for name, method in methods.items():
+            if method is None:
+                continue
+            n_out = len(inp) if name == "input" else RATE * len(inp)
+            t0 = time.perf_counter()
+            pred = method(inp, n_out)
+            seconds = time.perf_counter() - t0 if name != "input" else 0.0
+            if pred.shape != (n_out, 3):
+                raise RuntimeError(f"{name} returned {pred.shape}, expected ({n_out}, 3)")
+            t1 = time.perf_counter()
+            scored = score_shape(pred, gt, mesh, n_disks=n_disks, seed=seed)
+            scored.update(name=path.stem, seconds=seconds)
+            per_method[name].append(scored)
+            scoring = time.perf_counter() - t1
+            log(f"{protocol.name} {path.stem:<12} {name:<17} {seconds:7.2f} s  (scored in {scoring:.1f} s)")
+    out = {"title": protocol.title, "n_in": protocol.n_in, "n_out": RATE * protocol.n_in, "n_gt": protocol.n_gt}
+    out["methods"] = {}
+    for name, method in methods.items():
+        if method is None:
+            out["methods"][name] = {"unavailable": "the cgal package is not installed (pip install cgal)"}
+            continue
+        shapes_out = [
+            {"name": s["name"], "n_points": s["n_points"], "cd": float(s["cd"]), "hd": float(s["hd"]),
+             "p2s_mean": float(s["p2s"].mean()), "p2s_std": float(s["p2s"].std()), "seconds": s["seconds"]}
+            for s in per_method[name]
+        ]
+        out["methods"][name] = {"pooled": pool_method(per_method[name]), "shapes": shapes_out}
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def claims(result: dict) -> list[tuple[str, bool]]:
+    """Issue 3's checks on one protocol: puup beats midpoint, EAR and Poisson-resample
+    on CD and on NUC (every disk size), and EAR and Poisson-resample on P2S mean."""
+    m = result["methods"]
+    if "pooled" not in m.get("puup", {}):
+        return []
+    ours = m["puup"]["pooled"]
+    out = []
+    for other, keys in CLAIMS:
+        if "pooled" not in m.get(other, {}):
+            continue
+        theirs = m[other]["pooled"]
+        for key in keys:
+            if key == "nuc":
+                ok = all(ours["nuc"][p] < theirs["nuc"][p] for p in ours["nuc"])
+                label = f"NUC < {other}'s at every disk size"
+            else:
+                ok = ours[key] < theirs[key]
+                label = f"{CLAIM_NAMES[key]} < {other}'s"
+            out.append((label, ok))
+    return out
+
+
+def markdown_table(result: dict) -> str:
+    """One protocol's pooled results as a markdown table (distances x1e-3); the best
+    value of each column among the upsampling methods in bold."""
+    s = defaults.CD_HD_P2F_DISPLAY_SCALE
+    cols = [
+        ("CD ×10⁻³", lambda r: r["cd"] * s, 3),
+        ("HD ×10⁻³", lambda r: r["hd"] * s, 2),
+        ("P2S mean ×10⁻³", lambda r: r["p2s_mean"] * s, 3),
+        ("P2S std ×10⁻³", lambda r: r["p2s_std"] * s, 3),
+    ]
+    cols += [(f"NUC {_p_label(p)}", (lambda r, p=p: r["nuc"][_p_label(p)]), 3) for p in TABLE_P_VALUES]
+    cols += [("seconds", lambda r: r["seconds"], 2)]
+    rows = {name: m["pooled"] for name, m in result["methods"].items() if "pooled" in m}
+    best = {}
+    for title, get, _ in cols[:-1]:
+        values = [get(r) for name, r in rows.items() if name != "input"]
+        best[title] = min(values) if values else None
+    lines = ["| method | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, m in result["methods"].items():
+        if "pooled" not in m:
+            lines.append(f"| {name} (n/a: {m['unavailable']}) | " + " | ".join(["n/a"] * len(cols)) + " |")
+            continue
+        cells = []
+        for title, get, digits in cols:
+            value = get(m["pooled"])
+            text = f"{value:.{digits}f}"
+            is_best = name != "input" and best.get(title) is not None and value == best[title]
+            cells.append(f"**{text}**" if is_best else text)
+        label = f"{name} ({result['n_in']} pts, reference)" if name == "input" else name
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def markdown_section(results: dict, config: dict) -> str:
+    """The docs/benchmarks.md section: set-up, one table and its checks per protocol."""
+    b = baselines
+    shapes = ", ".join(config["shapes"])
+    text = [
+        "## Upsampling quality (issue 3)",
+        "",
+        f"Reproduce: `{config['command']}` ({config['machine']}; {config['minutes']:.1f} min).",
+        "",
+        f"Shapes: the {len(config['shapes'])} meshes of `meshes/val` ({shapes}), each centred on its bounding box and "
+        "scaled so its farthest vertex is at distance 1 (`puup.sampling.normalise_mesh_vertices`). "
+        f"Every method upsamples x{RATE} to exactly 4 N points. Inputs and ground truths are drawn with "
+        f"`numpy.random.default_rng([{config['seed']}, shape index, protocol])` (A: 0, B: 1).",
+        "",
+        "- **input**: the input itself (reference; its NUC is over N, not 4 N, points).",
+        f"- **midpoint**: the input pooled with the midpoints to each point's {b.MIDPOINT_K} nearest neighbours "
+        "(each pair once), reduced to 4 N by farthest point sampling.",
+        f"- **poisson-resample**: normals estimated from the input (PCA over {b.NORMAL_K} neighbours, oriented over "
+        f"the {b.NORMAL_K}-neighbour tangent-plane graph, open3d), screened Poisson reconstruction (open3d, depth "
+        f"{b.POISSON_DEPTH}, one thread), vertices below the {b.POISSON_DENSITY_QUANTILE:g} density quantile removed, "
+        f"then open3d's Poisson-disk sampling (sample elimination, init factor {b.POISSON_INIT_FACTOR}) of 4 N points.",
+        f"- **EAR**: CGAL's `edge_aware_upsample_point_set` (cgal {config['cgal']}) with the same estimated normals, "
+        f"sharpness angle {b.EAR_SHARPNESS_ANGLE:g}°, edge sensitivity {b.EAR_EDGE_SENSITIVITY:g}, neighbour radius "
+        f"{b.EAR_RADIUS_SPACINGS:g} x CGAL's average spacing ({b.EAR_SPACING_NEIGHBOURS} neighbours), asked for 4 N "
+        "points and trimmed to exactly 4 N by farthest point sampling.",
+        f"- **puup**: `upsample_points(points, Model('{config['model']}'), rate=4)` "
+        f"(sha256 {config['model_sha256'][:12]}; onnxruntime threads: {config['threads'] or 'default'}).",
+        "",
+        "CD and HD as PU-GCN's `evaluate.py` (each cloud in its own unit sphere; squared distances; HD is the sum "
+        "of the two directed maxima), averaged over shapes; P2S is the distance of each point to the mesh, mean and "
+        f"std over all points of all shapes; NUC is PU-Net's, {config['disks']} geodesic disks per shape of "
+        "0.2 %-1.2 % of the area, the same disks for every method, pooled over shapes. Seconds: the mean time "
+        "of one shape's upsampling, normal estimation included; puup on onnxruntime's threads, the baselines as "
+        "their libraries run them (the Poisson solver on one thread, for reproducible meshes).",
+    ]
+    for result in results.values():
+        text += ["", f"### {result['title']}", "", markdown_table(result)]
+        checks = claims(result)
+        if checks:
+            text += [""] + [f"- [{'x' if ok else ' '}] puup {label}" for label, ok in checks]
+    return "\n".join(text) + "\n"
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="stdout: the tables; stderr: progress.",
+    )
+    add = parser.add_argument
+    add("--shapes", help="comma-separated mesh names (stems) to run, e.g. ball,knight; default: all")
+    add("--meshes", type=Path, default=MESH_DIR, help=f"folder of meshes (default {MESH_DIR})")
+    add("--model", type=Path, help="puup model file (default: the bundled model)")
+    add("--disks", type=int, default=defaults.NUC_DISKS, help=f"NUC disks per shape (default {defaults.NUC_DISKS})")
+    add("--protocols", default="A,B", help="protocols to run: A (2048 -> 8192), B (5000 -> 20000); default A,B")
+    add("--methods", help=f"comma-separated subset of {','.join(METHODS)}; default: all")
+    add("--seed", type=int, default=defaults.SEED, help=f"seed of inputs, disks and methods (default {defaults.SEED})")
+    add("--threads", type=int, default=0, help="onnxruntime threads for puup (default 0: onnxruntime's choice)")
+    add("--out", type=Path, help="write every number (per shape and pooled) to this JSON file")
+    add("--markdown", action="store_true", help="print the whole docs/benchmarks.md section, not just the tables")
+    args = parser.parse_args(argv)
+    if args.disks < 1:
+        parser.error(f"--disks must be >= 1, got {args.disks}")
+    return args
+
+
+def _subset(text: str | None, known, option: str) -> list:
+    if text is None:
+        return list(known)
+    chosen = [t.strip() for t in text.split(",") if t.strip()]
+    for t in chosen:
+        if t not in known:
+            close = difflib.get_close_matches(t, list(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            fail(f"{option}: unknown {t!r}{hint}; choose from {','.join(known)}")
+    return [k for k in known if k in chosen]
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from puup.model import Model, default_model_path
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+
+    t_start = time.perf_counter()
+    shapes = select_shapes(list_meshes(args.meshes), args.shapes)
+    protocols = [p for p in PROTOCOLS if p.name in _subset(args.protocols, [p.name for p in PROTOCOLS], "--protocols")]
+    method_names = _subset(args.methods, METHODS, "--methods")
+    model_path = args.model or default_model_path()
+    try:
+        model = Model(model_path, threads=args.threads or None) if "puup" in method_names else None
+    except InputError as exc:
+        fail(str(exc))
+    methods = {k: v for k, v in make_methods(model, args.seed).items() if k in method_names}
+    if "EAR" in methods and methods["EAR"] is None:
+        log("EAR: the cgal package is not installed (pip install cgal); its rows are n/a")
+    results = {}
+    for protocol in protocols:
+        results[protocol.name] = run_protocol(protocol, shapes, methods, n_disks=args.disks, seed=args.seed, log=log)
+    minutes = (time.perf_counter() - t_start) / 60
+    config = {
+        "command": "python " + shlex.join([os.path.relpath(__file__, ROOT), *(sys.argv[1:] if argv is None else argv)]),
+        "shapes": [p.stem for _, p in shapes],
+        "seed": args.seed,
+        "disks": args.disks,
+        "model": _shown_path(model_path),
+        "model_sha256": hashlib.sha256(Path(model_path).read_bytes()).hexdigest() if Path(model_path).is_file() else "",
+        "threads": args.threads,
+        "cgal": _version("cgal"),
+        "open3d": _version("open3d"),
+        "machine": f"{_cpu_name()}, {os.cpu_count()} CPUs",
+        "minutes": minutes,
+        "baselines": {k: getattr(baselines, k) for k in dir(baselines) if k.isupper()},
+    }
+    if args.out is not None:
+        args.out.write_text(json.dumps({"config": config, "protocols": results}, indent=1) + "\n")
+        log(f"Wrote {args.out}")
+    if args.markdown:
+        print(markdown_section(results, config), end="")
+    else:
+        for result in results.values():
+            print(f"### {result['title']}\n\n{markdown_table(result)}\n")
+            for label, ok in claims(result):
+                print(f"- [{'x' if ok else ' '}] puup {label}")
+            print()
+    log(f"Done in {minutes:.1f} min ({len(shapes)} shapes, {len(protocols)} protocols, {args.disks} disks)")
+    return 0
+
+
+def _shown_path(path: Path) -> str:
+    path = Path(path).resolve()
+    return os.path.relpath(path, ROOT) if path.is_relative_to(ROOT) else str(path)
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _version(package: str) -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -69,7 +69,7 @@ def _default_output(input_path: Path, rate: float) -> Path:
 
 @app.command(no_args_is_help=True)
 def upsample(
-    input: Path = typer.Argument(..., help="Point cloud to upsample: .ply, .xyz/.txt/.pts or .pcd.", show_default=False),
+    input: Path = typer.Argument(..., help="Point cloud to upsample: .ply, .xyz/.txt/.pts, .pcd or .las/.laz.", show_default=False),
     rate: Optional[float] = typer.Option(
         None, "--rate", "-r", help="Total upsampling factor, any real >= 1 [default: the model's rate ** iters].",
         rich_help_panel=MODEL_PANEL, show_default=False,
@@ -158,7 +158,7 @@ def upsample(
             if progress is not None:
                 progress.stop()
         attributes = {} if xyz_only else carry_attributes(cloud.points, cloud.attributes, result.points)
-        written = write_points(out_path, result.points, attributes=attributes, force=force)
+        written = write_points(out_path, result.points, attributes=attributes, source=cloud.source, force=force)
         seconds = time.perf_counter() - t0
         passes = " then ".join(f"x{net.rate} ({p.patches:,} patches)" for p in result.passes)
         if as_json:
@@ -263,7 +263,7 @@ def _eval_shapes_table(shapes: list):
 
 @app.command(name="eval", no_args_is_help=True)
 def eval_command(
-    pred: Path = typer.Argument(..., help="Predicted point set (.ply/.xyz/.txt/.pts/.pcd), or a folder of them.", show_default=False),
+    pred: Path = typer.Argument(..., help="Predicted point set (.ply/.xyz/.txt/.pts/.pcd/.las), or a folder of them.", show_default=False),
     mesh: Optional[Path] = typer.Option(
         None, "--mesh", help="Ground-truth mesh (.off/.obj/.ply/.stl) of a single PRED file.",
         rich_help_panel=EVAL_INPUT_PANEL, show_default=False,
@@ -378,7 +378,7 @@ POISSON_PANEL = "Poisson"
 
 @app.command(no_args_is_help=True)
 def reconstruct(
-    input: Path = typer.Argument(..., help="Point cloud to mesh: .ply, .xyz/.txt/.pts or .pcd.", show_default=False),
+    input: Path = typer.Argument(..., help="Point cloud to mesh: .ply, .xyz/.txt/.pts, .pcd or .las/.laz.", show_default=False),
     output: Optional[Path] = typer.Option(
         None, "--output", "-o", help="Mesh file: .ply, .obj or .stl by extension \\[default: INPUT_mesh.ply beside the input].",
         rich_help_panel=OUTPUT_PANEL, show_default=False,

@@ -1,9 +1,11 @@
-"""Read and write point sets (PLY, XYZ/TXT/PTS, PCD) and read meshes for evaluation.
+"""Read and write point sets (PLY, XYZ/TXT/PTS, PCD, LAS/LAZ) and read meshes for evaluation.
 
-Point sets are parsed with numpy alone: coordinates always come back as float64
-(whatever the file stores), so georeferenced scans keep their millimetres, and rows
-with a NaN or infinite coordinate are dropped and counted. Every problem with a
-user's file raises `InputError` with one line naming the file and what to do.
+PLY, XYZ and PCD are parsed with numpy alone; LAS and LAZ go through laspy (and lazrs for
+LAZ), imported only when such a file is read or written (``pip install 'puup[las]'``).
+Coordinates always come back as float64 (whatever the file stores), so georeferenced
+scans keep their millimetres, and rows with a NaN or infinite coordinate are dropped and
+counted. Every problem with a user's file raises `InputError` with one line naming the
+file and what to do.
 """
 
 from __future__ import annotations
@@ -24,8 +26,11 @@ from puup.errors import InputError
 
 MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl")
 
-# File extension → point format; `.txt` and `.pts` are the same whitespace text as `.xyz`.
-POINT_SUFFIXES = {".ply": "ply", ".xyz": "xyz", ".txt": "xyz", ".pts": "xyz", ".pcd": "pcd"}
+# File extension → point format; `.txt` and `.pts` are the same whitespace text as `.xyz`,
+# `.laz` is LAS compressed with LASzip.
+POINT_SUFFIXES = {
+    ".ply": "ply", ".xyz": "xyz", ".txt": "xyz", ".pts": "xyz", ".pcd": "pcd", ".las": "las", ".laz": "las",
+}  # fmt: skip
 # Per-point attributes read_points returns and write_points accepts, with their dtypes.
 ATTRIBUTE_DTYPES = {"colors": np.uint8, "normals": np.float32, "intensity": np.float32}
 # A 6-column text file holds normals when every row of columns 4-6 has unit length within
@@ -39,6 +44,16 @@ TEXT_COMMENTS = ("#", "//")
 # F 4); georeferenced clouds, where float32 would cost millimetres, get F 8.
 PCD_FLOAT32_TOLERANCE = 1e-6
 TEXT_WRITE_CHUNK = 65536
+# LAS stores coordinates as int32 steps of a scale above an offset. Without the scale and
+# offset of a source file, puup takes offset = floor(min) per axis and the finest power of
+# ten that keeps the largest coordinate - offset within int32, but never coarser than
+# LAS_COARSEST_SCALE (mm: what survey data needs; a larger extent is an error) nor finer
+# than LAS_FINEST_SCALE (nm: finer steps only cost LAZ compression).
+LAS_COARSEST_SCALE = 1e-3
+LAS_FINEST_SCALE = 1e-9
+# LAS version written without a source file: 1.2 (point formats 0-3) is the one every
+# LAS reader accepts; a source's 1.3/1.4 file keeps its version.
+LAS_DEFAULT_VERSION = "1.2"
 
 
 class Mesh(NamedTuple):
@@ -87,18 +102,25 @@ class PointCloud(NamedTuple):
     points: (N, 3) float64, finite only.
     attributes: per-point arrays aligned with points, only those the file has:
         ``colors`` (N, 3) uint8, ``normals`` (N, 3) float32, ``intensity`` (N,) float32.
-    format: ``'ply'``, ``'xyz'`` (for .xyz, .txt, .pts) or ``'pcd'``.
+    format: ``'ply'``, ``'xyz'`` (for .xyz, .txt, .pts), ``'pcd'`` or ``'las'`` (.las, .laz).
     n_dropped: rows dropped because a coordinate was NaN or infinite.
+    source: what writing the same format back needs to stay faithful, or None. For LAS:
+        ``las_scale`` and ``las_offset`` (3 floats each), ``las_point_format`` (int),
+        ``las_version`` (``'1.2'``), ``las_global_encoding`` (int), ``las_color_depth``
+        (8 or 16: how the file stored its colours), ``las_vlrs`` and ``las_evlrs`` (lists
+        of ``(user_id, record_id, description, data bytes)``: the CRS and other records).
+        Pass it to ``write_points(..., source=)``.
     """
 
     points: np.ndarray
     attributes: dict[str, np.ndarray]
     format: str
     n_dropped: int
+    source: dict | None = None
 
 
 def point_format(path: str | Path) -> str:
-    """Return the point format of ``path`` from its extension: ``'ply'``, ``'xyz'`` or ``'pcd'``.
+    """Return the point format of ``path`` from its extension: ``'ply'``, ``'xyz'``, ``'pcd'`` or ``'las'``.
 
     Raises InputError for any other extension, listing the supported ones.
     """
@@ -111,7 +133,7 @@ def point_format(path: str | Path) -> str:
 
 
 def read_points(path: str | Path) -> PointCloud:
-    """Read a point set from a PLY, XYZ/TXT/PTS or PCD file.
+    """Read a point set from a PLY, XYZ/TXT/PTS, PCD or LAS/LAZ file.
 
     PLY: ascii, binary_little_endian and binary_big_endian; vertex properties x, y, z
     (any numeric type), optional nx ny nz, red green blue (uchar, or float in 0..1) and
@@ -123,11 +145,17 @@ def read_points(path: str | Path) -> PointCloud:
     colours (Leica PTS); anything else is ignored.
     PCD v0.7: DATA ascii, binary and binary_compressed (LZF); fields x y z, optional
     normal_x normal_y normal_z, rgb / rgba (packed) and intensity.
+    LAS/LAZ (through laspy; LAZ needs lazrs), versions 1.1-1.4, point formats 0-10: x y z
+    scaled by the header's scale and offset, intensity (uint16, values kept), red green
+    blue when the point format has them (see `_las_colors_to_uint8`); the header's grid,
+    version, point format and VLRs (CRS) come back in ``source``. Other dimensions
+    (classification, returns, GPS time) are not read.
 
     Returns a `PointCloud` with ``points (N, 3) float64`` and the attributes present,
     rows with a non-finite coordinate dropped (counted in ``n_dropped``).
     Raises InputError, naming the file, when it is missing, a directory, of an
-    unsupported extension, empty, malformed, truncated, or has no finite points.
+    unsupported extension, empty, malformed, truncated, or has no finite points, and
+    when a LAS/LAZ file needs laspy or lazrs and they are not installed.
     """
     path = Path(path)
     if path.is_dir():
@@ -135,6 +163,8 @@ def read_points(path: str | Path) -> PointCloud:
     if not path.is_file():
         raise InputError(f"point file {path} does not exist; check the path")
     fmt = point_format(path)
+    if fmt == "las":
+        return _read_las(path)  # laspy reads the file itself: no second copy of a big scan
     data = path.read_bytes()
     if not data.strip():
         raise InputError(f"point file {path} is empty; give a file with points")
@@ -152,6 +182,7 @@ def write_points(
     points: np.ndarray,
     *,
     attributes: dict[str, np.ndarray] | None = None,
+    source: dict | None = None,
     force: bool = False,
 ) -> Path:
     """Write a point set, choosing the format from the extension of ``path``.
@@ -165,12 +196,22 @@ def write_points(
     normal_x normal_y normal_z F 4, rgb U 4 (packed 0xAARRGGBB, alpha 255), intensity F 4.
     XYZ/TXT: ``x y z`` per line, attributes not written. PTS: a count line, then
     ``x y z [intensity]``. Text uses the shortest repr that reads back bit-exact.
+    LAS/LAZ: x y z as int32 on a grid, each within scale / 2 of the float64 given; colours
+    as RGB uint16 (value x 257, or as is for a source that stored 8-bit colours), intensity
+    rounded and clipped to uint16 (0..65535), normals not written; return number and
+    number of returns 1, every other dimension 0.
+    source: ``PointCloud.source`` of the file the points came from; LAS output keeps its
+        scale, offset, version, point format family (with or without GPS time, changed to
+        one with RGB when colours are given and without when not) and VLRs (CRS). Without
+        it: offset floor(min), the scale rule of LAS_COARSEST_SCALE, LAS_DEFAULT_VERSION,
+        point format 2 with colours, else 0. Ignored by the other formats.
     force: overwrite an existing file.
 
     The file is written to a temporary file in the same folder and renamed over ``path``,
     so a failed write leaves no partial output. Returns ``path``.
     Raises ValueError/TypeError for bad arrays, InputError for a bad target path
-    (unsupported extension, existing file without ``force``, missing folder).
+    (unsupported extension, existing file without ``force``, missing folder), for LAS
+    coordinates that int32 cannot hold on the grid, and when laspy or lazrs is missing.
     """
     path = Path(path)
     points, attributes = _validate_points(points, attributes)
@@ -185,6 +226,8 @@ def write_points(
         writer = _ply_writer(points, attributes)
     elif fmt == "pcd":
         writer = _pcd_writer(points, attributes)
+    elif fmt == "las":
+        writer = _las_writer(path, points, attributes, source)
     else:
         writer = _text_writer(points, attributes, pts=path.suffix.lower() == ".pts")
     _write_atomically(path, writer)
@@ -997,5 +1040,238 @@ def _pcd_writer(points: np.ndarray, attributes: dict[str, np.ndarray]) -> Callab
     def write(file: BinaryIO) -> None:
         file.write(header.encode("ascii"))
         file.write(table.tobytes())
+
+    return write
+
+
+# ----------------------------------------------------------------------------------------
+# LAS / LAZ
+# ----------------------------------------------------------------------------------------
+
+# Records not copied from a source file, as (user_id, record ids): laspy writes its own
+# extra-bytes (4) and LASzip records, and puup writes neither extra bytes nor waveforms
+# (packet descriptors 100-354, waveform data 65535).
+_LAS_SKIPPED_RECORDS = (
+    ("LASF_Spec", range(4, 5)), ("LASF_Spec", range(100, 355)), ("LASF_Spec", range(65535, 65536)),
+    ("laszip encoded", range(22204, 22205)),
+)  # fmt: skip
+# Global-encoding bits that describe waveform data, which puup does not write.
+_LAS_WAVEFORM_ENCODING = 0b0110
+_LAS_VERSIONS = ("1.1", "1.2", "1.3", "1.4")
+_INT32 = np.iinfo(np.int32)
+
+
+def _import_laspy(action: str, path: Path):
+    """Import laspy, or raise InputError saying how to install it (and lazrs, for .laz)."""
+    suffix = path.suffix.lower()
+    try:
+        import laspy
+    except ImportError:
+        raise InputError(f"{action} {suffix} needs laspy: pip install 'puup[las]'") from None
+    if suffix == ".laz" and not laspy.LazBackend.detect_available():
+        raise InputError(f"{action} .laz needs the lazrs package: pip install 'puup[las]'")
+    return laspy
+
+
+def _read_las(path: Path) -> PointCloud:
+    """Read a LAS/LAZ file through laspy: scaled x y z, intensity, colours, and ``source``."""
+    with open(path, "rb") as file:
+        head = file.read(4096)
+    if not head.strip() and len(head) < 4096:
+        raise InputError(f"point file {path} is empty; give a file with points")
+    laspy = _import_laspy("reading", path)
+    try:
+        with laspy.open(path) as reader:
+            header = reader.header
+            n_declared = header.point_count
+            if n_declared == 0:
+                raise InputError(f"point file {path} has no points; give a file with points")
+            if not header.are_points_compressed:
+                size = header.point_format.size
+                _check_las_length(path, n_declared, (path.stat().st_size - header.offset_to_point_data) // size)
+            las = reader.read()
+    except InputError:
+        raise
+    # lazrs.LazrsError (a RuntimeError) reports corrupt or truncated LAZ data.
+    except (laspy.LaspyException, ValueError, EOFError, OSError, RuntimeError) as exc:
+        raise InputError(
+            f"LAS file {path} could not be read ({exc}); check it is a LAS/LAZ file or re-export it"
+        ) from None
+    _check_las_length(path, n_declared, len(las.points))
+    names = set(las.point_format.dimension_names)
+    # las.x, las.y, las.z: the int32 records times the header's scale plus its offset, float64.
+    columns: _Columns = {axis: (np.asarray(getattr(las, axis), dtype=np.float64), np.dtype("f8")) for axis in "xyz"}
+    columns["intensity"] = (np.asarray(las.intensity), np.dtype(np.uint16))
+    color_depth = 16
+    if {"red", "green", "blue"} <= names:
+        colors, color_depth = _las_colors_to_uint8(np.stack([las.red, las.green, las.blue], axis=1))
+        for i, name in enumerate(("red", "green", "blue")):
+            columns[name] = (colors[:, i], np.dtype(np.uint8))
+    source = {
+        "las_scale": [float(v) for v in header.scales],
+        "las_offset": [float(v) for v in header.offsets],
+        "las_point_format": int(header.point_format.id),
+        "las_version": str(header.version),
+        "las_global_encoding": int(header.global_encoding.value),
+        "las_color_depth": color_depth,
+        "las_vlrs": _las_records(header.vlrs),
+        "las_evlrs": _las_records(header.evlrs),
+    }
+    return _finish_cloud(path, "las", columns)._replace(source=source)
+
+
+def _check_las_length(path: Path, n_declared: int, n_present: int) -> None:
+    if n_present < n_declared:
+        raise InputError(
+            f"LAS file {path} is truncated: its header declares {n_declared:,} points but only "
+            f"{max(n_present, 0):,} follow; re-export the file"
+        )
+
+
+def _las_colors_to_uint8(rgb: np.ndarray) -> tuple[np.ndarray, int]:
+    """LAS colours (N, 3) uint16 → (N, 3) uint8 and the depth the file stored them at.
+
+    The standard stores 16-bit values (0..65535), but many writers store 0..255: when no
+    value exceeds 255 they are kept as is (depth 8), otherwise the high byte is taken
+    (``v >> 8``, depth 16), exact for both the ``c * 257`` and ``c << 8`` encodings.
+    """
+    rgb = np.asarray(rgb, dtype=np.uint16)
+    if rgb.size == 0 or int(rgb.max()) <= 255:
+        return rgb.astype(np.uint8), 8
+    return (rgb >> 8).astype(np.uint8), 16
+
+
+def _las_records(records) -> list[tuple[str, int, str, bytes]]:
+    """laspy VLRs/EVLRs → ``(user_id, record_id, description, data)``, less _LAS_SKIPPED_RECORDS."""
+    kept = []
+    for record in records or ():
+        if any(record.user_id == user and record.record_id in ids for user, ids in _LAS_SKIPPED_RECORDS):
+            continue
+        description = record.description
+        if isinstance(description, bytes):
+            description = description.rstrip(b"\0").decode("ascii", errors="replace")
+        kept.append((str(record.user_id), int(record.record_id), description, bytes(record.record_data_bytes())))
+    return kept
+
+
+class _LasLayout(NamedTuple):
+    scale: np.ndarray  # (3,) float64 coordinate step per axis
+    offset: np.ndarray  # (3,) float64
+    point_format: int
+    version: str
+    global_encoding: int
+    color_depth: int  # 8: colours stored 0..255, 16: stored 0..65535 (the standard)
+    vlrs: list[tuple[str, int, str, bytes]]
+    evlrs: list[tuple[str, int, str, bytes]]
+
+
+def _las_layout(path: Path, points: np.ndarray, has_colors: bool, source: dict | None) -> _LasLayout:
+    """The grid, version, point format and records of a LAS file to write (see write_points)."""
+    if source is not None and not isinstance(source, dict):
+        raise TypeError(f"source must be a dict (PointCloud.source) or None, got {type(source).__name__}")
+    source = source or {}
+    if ("las_scale" in source) != ("las_offset" in source):
+        raise ValueError(f"source must give both 'las_scale' and 'las_offset' or neither, got keys {sorted(source)}")
+    if "las_scale" in source:
+        scale = np.asarray(source["las_scale"], dtype=np.float64)
+        offset = np.asarray(source["las_offset"], dtype=np.float64)
+        if scale.shape != (3,) or not (np.isfinite(scale).all() and (scale > 0).all()):
+            raise ValueError(f"source 'las_scale' must be 3 positive finite numbers, got {source['las_scale']!r}")
+        if offset.shape != (3,) or not np.isfinite(offset).all():
+            raise ValueError(f"source 'las_offset' must be 3 finite numbers, got {source['las_offset']!r}")
+    else:
+        scale, offset = _las_default_grid(path, points)
+    source_format = source.get("las_point_format")
+    if source_format is not None and source_format not in range(11):
+        raise ValueError(f"source 'las_point_format' must be an int in 0..10, got {source_format!r}")
+    point_format = _las_point_format(source_format, has_colors)
+    version = source.get("las_version", LAS_DEFAULT_VERSION)
+    if version not in _LAS_VERSIONS:
+        raise ValueError(f"source 'las_version' must be one of {', '.join(_LAS_VERSIONS)}, got {version!r}")
+    if point_format in (2, 3) and version < "1.2":
+        version = "1.2"  # RGB point formats came with LAS 1.2
+    color_depth = source.get("las_color_depth", 16)
+    if color_depth not in (8, 16):
+        raise ValueError(f"source 'las_color_depth' must be 8 or 16, got {color_depth!r}")
+    encoding = int(source.get("las_global_encoding", 0)) & ~_LAS_WAVEFORM_ENCODING
+    return _LasLayout(
+        scale, offset, point_format, version, encoding, color_depth,
+        list(source.get("las_vlrs", ())), list(source.get("las_evlrs", ())),
+    )  # fmt: skip
+
+
+def _las_default_grid(path: Path, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scale (3,) and offset (3,) for points without a source file (rule at LAS_COARSEST_SCALE)."""
+    offset = np.floor(points.min(axis=0))
+    span = float((points.max(axis=0) - offset).max())
+    finest, coarsest = round(np.log10(LAS_FINEST_SCALE)), round(np.log10(LAS_COARSEST_SCALE))
+    for exponent in range(finest, coarsest + 1):
+        scale = float(f"1e{exponent}")
+        if np.rint(span / scale) <= _INT32.max:
+            return np.full(3, scale), offset
+    raise InputError(
+        f"output {path}: the points span {span:,.0f} units, more than LAS int32 coordinates hold at "
+        f"{LAS_COARSEST_SCALE:g} steps ({_INT32.max * LAS_COARSEST_SCALE:,.0f}); write .ply or .pcd instead"
+    )
+
+
+def _las_point_format(source_format: int | None, has_colors: bool) -> int:
+    """Point format to write: the source's family (GPS time or not, 1.4 formats or not),
+    with RGB when there are colours and without when not; no waveforms, NIR or extra bytes."""
+    if source_format is None:
+        return 2 if has_colors else 0
+    if source_format >= 6:
+        return 7 if has_colors else 6
+    gps = source_format in (1, 3, 4, 5)
+    return (3 if gps else 2) if has_colors else (1 if gps else 0)
+
+
+def _las_quantise(path: Path, points: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Points (N, 3) float64 → (N, 3) int32 steps of ``scale`` above ``offset`` (nearest)."""
+    steps = np.rint((points - offset) / scale)
+    for axis, name in enumerate("xyz"):
+        low, high = steps[:, axis].min(), steps[:, axis].max()
+        if low < _INT32.min or high > _INT32.max:
+            raise InputError(
+                f"output {path}: {name} coordinates {points[:, axis].min():.17g}..{points[:, axis].max():.17g} do not "
+                f"fit LAS int32 steps of {scale[axis]:g} from offset {offset[axis]:.17g}; write .ply or .pcd instead"
+            )
+    return steps.astype(np.int32)
+
+
+def _las_writer(
+    path: Path, points: np.ndarray, attributes: dict[str, np.ndarray], source: dict | None
+) -> Callable[[BinaryIO], None]:
+    laspy = _import_laspy("writing", path)
+    from puup import __version__
+
+    layout = _las_layout(path, points, "colors" in attributes, source)
+    steps = _las_quantise(path, points, layout.scale, layout.offset)
+    try:
+        header = laspy.LasHeader(version=layout.version, point_format=layout.point_format)
+    except laspy.LaspyException as exc:
+        raise ValueError(f"source 'las_version' {layout.version} and 'las_point_format' do not fit ({exc})") from None
+    header.scales = layout.scale
+    header.offsets = layout.offset
+    header.global_encoding.value = layout.global_encoding
+    header.generating_software = f"puup {__version__}"
+    header.vlrs.extend(laspy.VLR(*record) for record in layout.vlrs)
+    if layout.evlrs and layout.version >= "1.4":
+        from laspy.vlrs.vlrlist import VLRList
+
+        header.evlrs = VLRList(laspy.VLR(*record) for record in layout.evlrs)
+    las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(len(points), header=header))
+    las.X, las.Y, las.Z = steps[:, 0], steps[:, 1], steps[:, 2]
+    las.return_number[:] = 1
+    las.number_of_returns[:] = 1
+    if "colors" in attributes:
+        rgb = attributes["colors"].astype(np.uint16) * (257 if layout.color_depth == 16 else 1)
+        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    if "intensity" in attributes:
+        las.intensity = np.clip(np.rint(np.nan_to_num(attributes["intensity"])), 0, 65535).astype(np.uint16)
+    compress = path.suffix.lower() == ".laz"
+
+    def write(file: BinaryIO) -> None:
+        las.write(file, do_compress=compress)
 
     return write

@@ -214,3 +214,22 @@ def test_attributes_carried_unless_xyz_only(tmp_path):
     assert np.array_equal(out.attributes["colors"], colors[nearest])
     res = runner.invoke(app, ["upsample", str(src), "--xyz-only", "-o", str(tmp_path / "bare.ply"), "-q"])
     assert res.exit_code == 0 and read_points(tmp_path / "bare.ply").attributes == {}
+
+
+def test_las_round_trip_keeps_grid_crs_and_attributes(shared_data, tmp_path):
+    pytest.importorskip("laspy")
+    from puup.io import read_points, write_points
+
+    scan = read_points(shared_data / "scans" / "autzen_trim.las")
+    keep = np.argsort(np.linalg.norm(scan.points - scan.points[0], axis=1))[:1500]  # a compact piece
+    small = write_points(tmp_path / "piece.las", scan.points[keep],
+                         attributes={k: v[keep] for k, v in scan.attributes.items()}, source=scan.source)
+    res = runner.invoke(app, ["upsample", str(small), "-q"])
+    assert res.exit_code == 0, res.stderr
+    out = read_points(tmp_path / "piece_x4.las")
+    assert len(out.points) == 6000
+    assert out.source["las_scale"] == scan.source["las_scale"]
+    assert len(out.source["las_vlrs"]) == len(scan.source["las_vlrs"])
+    grid = (out.points - np.asarray(out.source["las_offset"])) / np.asarray(out.source["las_scale"])
+    assert np.abs(grid - np.round(grid)).max() < 1e-6
+    assert sorted(out.attributes) == ["colors", "intensity"]

@@ -142,7 +142,7 @@ BAD_INPUTS = {
     "ply mesh": (lambda d: _write_mesh_files(d)[0], r"tetra.ply looks like a mesh (4 faces); give a point cloud"),
     "obj mesh": (lambda d: _write_mesh_files(d)[1], r"tetra.obj looks like a mesh (4 faces); give a point cloud"),
     "missing": (lambda d: d / "nope.xyz", "does not exist; check the path"),
-    "las": (lambda d: (d / "scan.las").write_bytes(b"LASF") and d / "scan.las", "unsupported extension '.las'"),
+    "e57": (lambda d: (d / "scan.e57").write_bytes(b"ASTM-E57") and d / "scan.e57", "unsupported extension '.e57'"),
     "no normals to keep": (lambda d: write_points(d / "p.xyz", sphere()), "has no normals; use --normals estimate"),
 }
 

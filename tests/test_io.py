@@ -194,7 +194,7 @@ def test_point_format_from_extension(name, fmt):
     assert point_format(f"scan{name}") == fmt
 
 
-@pytest.mark.parametrize("name", ["scan.las", "scan.obj", "scan"])
+@pytest.mark.parametrize("name", ["scan.e57", "scan.obj", "scan"])
 def test_point_format_rejects_unsupported(name):
     supported = r"\.ply, \.xyz, \.txt, \.pts, \.pcd"
     with pytest.raises(InputError, match=rf"scan.*(unsupported extension|no extension).*{supported}"):
@@ -206,7 +206,8 @@ def test_point_format_rejects_unsupported(name):
 # ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("suffix", list(POINT_SUFFIXES))
+# LAS stores coordinates on an int32 grid: its round trips are in tests/test_io_las.py.
+@pytest.mark.parametrize("suffix", [s for s, fmt in POINT_SUFFIXES.items() if fmt != "las"])
 @pytest.mark.parametrize("n", [1, 7, 300])
 def test_round_trip_keeps_float64_exactly(tmp_path, suffix, n):
     points = georeferenced_points(max(n, 2))[:n]
@@ -703,9 +704,9 @@ def test_read_directory(tmp_path):
 
 
 def test_read_unsupported_extension(tmp_path):
-    path = tmp_path / "scan.las"
-    path.write_bytes(b"LASF")
-    with pytest.raises(InputError, match=r"scan\.las has unsupported extension '\.las'; use one of"):
+    path = tmp_path / "scan.e57"
+    path.write_bytes(b"ASTM-E57")
+    with pytest.raises(InputError, match=r"scan\.e57 has unsupported extension '\.e57'; use one of"):
         read_points(path)
 
 
@@ -1016,8 +1017,8 @@ def test_write_validates_arrays(tmp_path, points, attributes, error, match):
 
 
 def test_write_bad_targets(tmp_path):
-    with pytest.raises(InputError, match=r"a\.las has unsupported extension"):
-        write_points(tmp_path / "a.las", np.zeros((1, 3)))
+    with pytest.raises(InputError, match=r"a\.e57 has unsupported extension"):
+        write_points(tmp_path / "a.e57", np.zeros((1, 3)))
     with pytest.raises(InputError, match=r"output folder .*missing does not exist; create it first"):
         write_points(tmp_path / "missing" / "a.ply", np.zeros((1, 3)))
     (tmp_path / "d.ply").mkdir()

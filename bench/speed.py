@@ -1,0 +1,159 @@
+"""Inference speed: onnxruntime vs torch eager on the same patches, the FLOP rate against
+the machine's measured matmul peak, and end-to-end `puup upsample` at 100k and 1M points.
+
+    python bench/speed.py [--model PATH] [--checkpoint runs/NAME/best.pt] [--sizes 100000,1000000]
+
+The end-to-end clouds are dense uniform samples of the val meshes (scaled to 1 m), each
+run in a fresh process so its peak RSS is its own. Prints markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MESHES = ROOT.parent / "shared" / "data" / "meshes" / "val"
+# Timed repetitions per measurement (the median is reported).
+REPEATS = 5
+# Patches per batch in the network timing (the runtime's default batch).
+BATCH = 8
+
+
+def count_macs(net: dict) -> int:
+    """Multiply-accumulates of one patch through the PU-Net described by `net` (metadata)."""
+    n, r = net["num_points"], net["rate"]
+    pts = [n // d for d in net["level_divisors"]]
+    macs, cin = 0, 0
+    for s, k, widths in zip(pts, net["nsample"], net["mlps"]):
+        c = cin + 3
+        for w in widths:
+            macs += s * k * c * w
+            c = w
+        cin = widths[-1]
+    c = net["feature_channels"]
+    macs += sum(s * w[-1] * c for s, w in zip(pts[1:], net["mlps"][1:]))
+    concat = c * len(net["mlps"]) + 3
+    e1, e2 = net["expansion"]
+    macs += n * concat * r * e1 + r * n * e1 * e2
+    c = e2
+    for w in net["reconstruction"]:
+        macs += r * n * c * w
+        c = w
+    return macs
+
+
+def matmul_peak_gflops(size: int = 2048) -> float:
+    a = np.random.default_rng(0).standard_normal((size, size), dtype=np.float32)
+    a @ a
+    times = []
+    for _ in range(REPEATS):
+        t = time.perf_counter()
+        a @ a
+        times.append(time.perf_counter() - t)
+    return 2 * size**3 / statistics.median(times) / 1e9
+
+
+def time_networks(model_path: Path, checkpoint: Path | None) -> dict:
+    from export.onnx_export import random_unit_patches
+    from puup.model import Model
+
+    model = Model(model_path)
+    x = random_unit_patches(BATCH, model.patch_size, seed=0)
+    model.run(x)
+    ort_times = []
+    for _ in range(REPEATS):
+        t = time.perf_counter()
+        model.run(x)
+        ort_times.append(time.perf_counter() - t)
+    out = {"ort_ms_per_patch": statistics.median(ort_times) / BATCH * 1e3, "macs": count_macs(model.info.metadata["network"])}
+    if checkpoint is not None:
+        import torch
+
+        from export.onnx_export import load_checkpoint_model
+
+        net, _ = load_checkpoint_model(checkpoint)
+        xt = torch.from_numpy(x)
+        with torch.no_grad():
+            net(xt)
+            times = []
+            for _ in range(REPEATS):
+                t = time.perf_counter()
+                net(xt)
+                times.append(time.perf_counter() - t)
+        out["torch_ms_per_patch"] = statistics.median(times) / BATCH * 1e3
+    return out
+
+
+def dense_cloud(n: int, path: Path) -> Path:
+    from puup.io import read_mesh, write_points
+    from puup.sampling import normalise_mesh_vertices, sample_surface_points
+
+    meshes = sorted(MESHES.iterdir())
+    parts, rng = [], np.random.default_rng(0)
+    for i, m in enumerate(meshes):
+        mesh = read_mesh(m)
+        v = normalise_mesh_vertices(mesh.vertices) + [3.0 * i, 0, 0]  # side by side, 1 m radius each
+        parts.append(sample_surface_points(v, mesh.faces, n // len(meshes) + (i < n % len(meshes)), rng=rng).points)
+    return write_points(path, np.concatenate(parts), force=True)
+
+
+def run_upsample(src: Path, extra: list[str]) -> dict:
+    out = src.with_name(src.stem + "_up.ply")
+    cmd = [sys.executable, "-m", "puup.cli", "upsample", str(src), "-o", str(out), "--force", "--quiet", "--json", *extra]
+    t = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as so, tempfile.TemporaryFile("w+") as se:
+        proc = subprocess.Popen(cmd, stdout=so, stderr=se, text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t
+        so.seek(0)
+        se.seek(0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise SystemExit(f"upsample failed: {se.read()}")
+        summary = json.loads(so.read())
+    out.unlink()
+    return {"wall_s": wall, "peak_mib": usage.ru_maxrss / 1024, "out": summary["output_points"], "n": summary["input_points"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--checkpoint", type=Path, default=None, help="torch checkpoint of the same model, for the eager ratio")
+    parser.add_argument("--sizes", default="100000,1000000")
+    args = parser.parse_args()
+    from puup.model import default_model_path
+
+    model_path = args.model or default_model_path()
+    peak = matmul_peak_gflops()
+    net = time_networks(model_path, args.checkpoint)
+    gflop = 2 * net["macs"] / 1e9
+    ort_rate = gflop / (net["ort_ms_per_patch"] / 1e3)
+    print(f"matmul peak (numpy float32 2048^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s\n")
+    print("| network, batch of 8 | ms / patch | GFLOP / patch | GFLOP/s | % of matmul peak |")
+    print("|---|---|---|---|---|")
+    print(f"| onnxruntime | {net['ort_ms_per_patch']:.1f} | {gflop:.2f} | {ort_rate:.0f} | {100 * ort_rate / peak:.0f}% |")
+    if "torch_ms_per_patch" in net:
+        rate = gflop / (net["torch_ms_per_patch"] / 1e3)
+        print(f"| torch eager | {net['torch_ms_per_patch']:.1f} | {gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
+        print(f"\nonnxruntime / torch eager time ratio: {net['ort_ms_per_patch'] / net['torch_ms_per_patch']:.2f}\n")
+    print("| input points | passes | output points | wall s | input points/s | peak RSS MiB |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(s) for s in args.sizes.split(",")):
+            src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
+            for iters in (1, 2):
+                r = run_upsample(src, ["--iters", str(iters)] + (["--model", str(args.model)] if args.model else []))
+                print(f"| {r['n']:,} | {iters} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | {r['peak_mib']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

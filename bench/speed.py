@@ -129,6 +129,7 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--checkpoint", type=Path, default=None, help="torch checkpoint of the same model, for the eager ratio")
     parser.add_argument("--sizes", default="100000,1000000")
+    parser.add_argument("--iters2-max", type=int, default=200_000, help="largest input also run with --iters 2 (x16)")
     args = parser.parse_args()
     from puup.model import default_model_path
 
@@ -150,7 +151,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(s) for s in args.sizes.split(",")):
             src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
-            for iters in (1, 2):
+            for iters in (1, 2) if n <= args.iters2_max else (1,):
                 r = run_upsample(src, ["--iters", str(iters)] + (["--model", str(args.model)] if args.model else []))
                 print(f"| {r['n']:,} | {iters} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | {r['peak_mib']:.0f} |")
 

@@ -47,6 +47,20 @@ def handle_errors(verbose: bool = False):
         raise typer.Exit(1)
 
 
+def _start_progress(quiet: bool):
+    """A started, transient progress bar on stderr (count, ETA), or None when quiet."""
+    if quiet:
+        return None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    progress = Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        console=err_console, transient=True,
+    )
+    progress.start()
+    return progress
+
+
 def print_json(obj) -> None:
     """Write one JSON document to stdout."""
     sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
@@ -133,15 +147,8 @@ def upsample(
             check_mesh_output(default_mesh_path(out_path), force=force)
         if cloud.n_dropped and not quiet:
             err_console.print(f"[yellow]Warning:[/yellow] dropped {cloud.n_dropped:,} points with non-finite coordinates")
-        progress, task = None, None
-        if not quiet:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            progress = Progress(
-                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                console=err_console, transient=True,
-            )
-            progress.start()
+        task = None
+        progress = _start_progress(quiet)
 
         def on_pass(i: int, n: int, n_in: int) -> None:
             nonlocal task
@@ -324,15 +331,9 @@ def eval_command(
             if mesh is None:
                 raise InputError(f"give the ground-truth surface of {pred} with --mesh MESH")
             pairs = [(pred.stem, pred, mesh, gt)]
-        progress, task = None, None
-        if not quiet:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-            progress = Progress(
-                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                console=err_console, transient=True,
-            )
-            progress.start()
+        task = None
+        progress = _start_progress(quiet)
+        if progress is not None:
             task = progress.add_task("evaluating", total=len(pairs))
         shapes = []
         try:

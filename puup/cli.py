@@ -16,7 +16,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from puup.errors import InputError, PuupError
+from puup.errors import InputError
 
 app = typer.Typer(
     name="puup",

@@ -91,28 +91,22 @@ def face_areas(mesh) -> np.ndarray:
 
 
 def sample_surface(mesh, n: int, *, seed: int | np.random.Generator = defaults.SEED) -> SurfacePoints:
-    """Draw ``n`` points uniformly by area on the mesh surface.
+    """Draw ``n`` points uniformly by area on the mesh surface (puup.sampling).
 
-    Triangles are chosen with probability proportional to area, then a point uniformly
-    inside each (``sqrt`` barycentric trick). Returns SurfacePoints (``(n, 3) float64``,
-    ``(n,) int64``). Same mesh and seed give the same points, bit for bit.
+    Returns SurfacePoints (``(n, 3) float64``, ``(n,) int64`` faces). Same mesh and seed
+    give the same points, bit for bit.
     """
+    from puup.sampling import sample_surface_points
+
     v, f = _check_mesh(mesh)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative int, got {n!r}")
-    areas = face_areas((v, f))
-    total = areas.sum()
-    if not total > 0:
+    if not face_areas((v, f)).sum() > 0:
         raise ValueError("mesh has zero surface area: every face is degenerate")
-    rng = np.random.default_rng(seed)
-    cdf = np.cumsum(areas) / total
-    face = np.minimum(np.searchsorted(cdf, rng.random(n), side="right"), len(f) - 1)
-    r1 = np.sqrt(rng.random(n))
-    r2 = rng.random(n)
-    w0, w1, w2 = 1.0 - r1, r1 * (1.0 - r2), r1 * r2
-    tri = v[f[face]]
-    points = w0[:, None] * tri[:, 0] + w1[:, None] * tri[:, 1] + w2[:, None] * tri[:, 2]
-    return SurfacePoints(points, face.astype(np.int64))
+    if n == 0:
+        return SurfacePoints(np.zeros((0, 3)), np.zeros(0, np.int64))
+    sample = sample_surface_points(v, f, int(n), rng=np.random.default_rng(seed))
+    return SurfacePoints(sample.points, sample.face_index)
 
 
 def _raycasting_scene(vertices: np.ndarray, faces: np.ndarray):

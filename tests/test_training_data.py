@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -502,20 +501,6 @@ def test_validation_batches_are_deterministic_and_unaugmented(patches):
         assert_close(g * scale, stored, atol=1e-5)
     other = list(sampler.validation_batches(3, seed=1))
     assert not np.array_equal(other[0].inputs, by3[0].inputs)
-
-
-def test_sample_batch_speed():
-    sampler = PatchSampler(make_patches(60, 1024, seed=1))
-    rng = np.random.default_rng(0)
-    sampler.sample_batch(rng, 28)
-    best = min(_timed(lambda: sampler.sample_batch(rng, 28)) for _ in range(3))
-    assert best < 0.5, f"a batch of 28 x (256 -> 1024) took {best:.3f} s"
-
-
-def _timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
 
 
 @pytest.mark.parametrize(

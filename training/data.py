@@ -47,6 +47,10 @@ from typing import NamedTuple
 import numpy as np
 
 from puup.errors import InputError
+from puup.sampling import SurfaceSample, sample_surface_points  # noqa: F401 - part of this module's API
+from puup.sampling import check_mesh_arrays as _check_mesh
+from puup.sampling import corner_areas as _triangle_areas
+from puup.sampling import sample_in_triangles as _sample_in_triangles
 
 logger = logging.getLogger(__name__)
 
@@ -189,13 +193,6 @@ class NormalizedMesh(NamedTuple):
     scale: float
 
 
-class SurfaceSample(NamedTuple):
-    """``points: (N, 3) float64`` on the surface; ``face_index: (N,) int64`` the triangle each lies on."""
-
-    points: np.ndarray
-    face_index: np.ndarray
-
-
 class GeodesicBall(NamedTuple):
     """Points within a geodesic radius.
 
@@ -240,18 +237,6 @@ def _check_points(name: str, points: np.ndarray) -> None:
         raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
 
 
-def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
-    _check_points("vertices", vertices)
-    if not isinstance(faces, np.ndarray) or faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must be an array of shape (F, 3), got {getattr(faces, 'shape', type(faces))}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise TypeError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
-    if len(faces) == 0:
-        raise ValueError("faces is empty; a mesh needs at least one triangle")
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise ValueError(f"faces index outside [0, {len(vertices)}): min {faces.min()}, max {faces.max()}")
-
-
 def normalize_mesh(vertices: np.ndarray) -> NormalizedMesh:
     """Centre vertices at their bounding-box centre and scale the farthest vertex to distance 1.
 
@@ -265,47 +250,6 @@ def normalize_mesh(vertices: np.ndarray) -> NormalizedMesh:
     if not scale > MIN_RADIUS:
         raise ValueError(f"mesh is degenerate: all {len(vertices)} vertices coincide")
     return NormalizedMesh((vertices - centre) / scale, centre, scale)
-
-
-def _triangle_areas(corners: np.ndarray) -> np.ndarray:
-    """``corners: (T, 3, 3)`` → ``(T,) float64`` areas."""
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    return 0.5 * np.linalg.norm(cross, axis=1)
-
-
-def _sample_in_triangles(corners: np.ndarray, cumulative_area: np.ndarray, n: int, rng: np.random.Generator):
-    """Area-uniform samples in a triangle soup.
-
-    ``corners: (T, 3, 3) float64``, ``cumulative_area: (T,) float64`` → points
-    ``(n, 3) float64`` and the ``(n,) int64`` triangle each lies in.
-    """
-    tri = np.searchsorted(cumulative_area, rng.random(n) * cumulative_area[-1], side="right")
-    tri = np.minimum(tri, len(corners) - 1)
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    a = corners[tri, 0]
-    points = a + u[:, None] * (corners[tri, 1] - a) + v[:, None] * (corners[tri, 2] - a)
-    return points, tri.astype(np.int64)
-
-
-def sample_surface_points(
-    vertices: np.ndarray, faces: np.ndarray, n: int, *, rng: np.random.Generator
-) -> SurfaceSample:
-    """Draw ``n`` points uniformly by area on a triangle mesh.
-
-    ``vertices: (V, 3)`` float (converted to float64), ``faces: (F, 3)`` integer indices.
-    Returns points ``(n, 3) float64`` and the ``(n,) int64`` face each lies on.
-    """
-    _check_mesh(vertices, faces)
-    if not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    corners = np.asarray(vertices, dtype=np.float64)[faces]
-    cumulative = np.cumsum(_triangle_areas(corners))
-    if not cumulative[-1] > 0:
-        raise ValueError("mesh has zero surface area")
-    points, tri = _sample_in_triangles(corners, cumulative, int(n), rng)
-    return SurfaceSample(points, tri)
 
 
 def _face_normals(corners: np.ndarray) -> np.ndarray:

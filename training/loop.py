@@ -206,7 +206,7 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     steps_per_epoch = max(1, len(sampler) // cfg.batch_size)
     total_steps = opts.steps if opts.steps is not None else (None if opts.max_minutes else cfg.epochs * steps_per_epoch)
     budget_s = opts.max_minutes * 60 if opts.max_minutes else None
-    start_step = step
+
     val_items = make_validation_set(opts.val_dir, rate=net_cfg.rate) if opts.val_dir else []
 
     provenance_base = {

@@ -158,6 +158,9 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
         onnx.save(proto, tmp)
         check_default_domain(tmp)
         report = check_parity(model, tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the mode open() would
         os.replace(tmp, path)
         return report
     finally:

@@ -214,10 +214,27 @@ def info(
         from rich.console import Console
         from rich.table import Table
 
+        training, scores = meta.get("training", {}), meta.get("metrics", {})
+        rows = [
+            ("format version", meta["puup_format_version"]),
+            ("architecture", meta.get("architecture", "")),
+            ("rate", f"x{meta['rate']}"),
+            ("patch size", f"{meta['patch_size']} points in, {meta['rate'] * meta['patch_size']} out"),
+            ("normalisation", meta["normalisation"].get("type")),
+            ("input ordering", meta["input_ordering"].get("type")),
+            ("radii", meta["network"].get("radii")),
+            ("residual output", meta["network"].get("residual")),
+            ("trained on", f"{training.get('data', '?')} ({training.get('patches', '?')} patches, recipe {training.get('recipe', '?')})"),
+            ("training", f"{training.get('steps', '?')} steps, {training.get('wall_time_s', '?')} s on {training.get('hardware', '?')}"),
+            ("commit", training.get("commit", "?")),
+        ]
+        if "val_cd" in scores:
+            rows.append(("validation", f"CD {scores['val_cd'] * 1e3:.3f}e-3, P2S {scores.get('val_p2s', float('nan')) * 1e3:.3f}e-3"))
         table = Table(title=str(net.path), show_header=False)
-        for key, value in meta.items():
-            table.add_row(key, value if isinstance(value, str) else json.dumps(value))
+        for key, value in rows:
+            table.add_row(key, str(value))
         Console().print(table)
+        err_console.print("All metadata: puup info --json")
 
 # ------------------------------------------------------------------ eval
 from puup import defaults as _eval_defaults  # noqa: E402 - light module: the defaults shown in --help

@@ -179,7 +179,7 @@ def upsample(
         if not quiet:
             err_console.print(
                 f"Wrote {written} ({len(result.points):,} points = x{_format_rate(total_rate)} of {len(cloud.points):,}; "
-                f"{passes}, FPS to {len(result.points):,}; {seconds:.1f} s)"
+                f"{passes}, merged to {len(result.points):,}; {seconds:.1f} s)"
                 + ("" if reconstruct else f" -> puup reconstruct {written}")
             )
         if reconstruct:

@@ -8,6 +8,7 @@ be in the default ONNX domain and onnxruntime must match torch on random patches
 from __future__ import annotations
 
 import json
+import logging
 import os
 import tempfile
 import warnings
@@ -134,6 +135,8 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
     try:
         example = torch.from_numpy(random_unit_patches(2, model.config.num_points, seed=0))
         batch = torch.export.Dim("batch", min=1, max=4096)
+        # the exporter logs a warning per missing torchvision op; nothing here uses torchvision
+        logging.getLogger("torch.onnx").setLevel(logging.ERROR)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             torch.onnx.export(

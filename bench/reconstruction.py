@@ -27,7 +27,6 @@ x4, the mesh from each) of --picture-shape without noise goes to --picture.
 from __future__ import annotations
 
 import argparse
-import difflib
 import hashlib
 import json
 import os
@@ -40,9 +39,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common import list_meshes, select_shapes
 from puup import defaults, metrics
 from puup.errors import InputError
-from puup.io import MESH_SUFFIXES, Mesh, read_mesh
+from puup.io import Mesh, read_mesh
 from puup.reconstruct import reconstruct_points
 from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
 
@@ -70,32 +70,6 @@ VIEW_FOV_DEG = 38.0
 # ----------------------------------------------------------------------------- inputs
 
 
-def list_meshes(folder: Path) -> list[Path]:
-    """The mesh files of ``folder``, sorted by name (the index of a shape seeds its samples)."""
-    if not folder.is_dir():
-        raise SystemExit(f"Error: mesh folder {folder} does not exist; pass --meshes DIR")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-    if not files:
-        raise SystemExit(f"Error: mesh folder {folder} has no {', '.join(MESH_SUFFIXES)} files")
-    return files
-
-
-def select_shapes(files: list[Path], names: str | None) -> list[tuple[int, Path]]:
-    """``(index in files, path)`` of the shapes named in ``names`` ("a,b"), or of all."""
-    if names is None:
-        return list(enumerate(files))
-    by_name = {p.stem: i for i, p in enumerate(files)} | {p.name: i for i, p in enumerate(files)}
-    chosen = []
-    for name in (n.strip() for n in names.split(",") if n.strip()):
-        if name not in by_name:
-            close = difflib.get_close_matches(name, [p.stem for p in files], n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise SystemExit(f"Error: --shapes: no mesh {name!r} in {files[0].parent}{hint}")
-        if by_name[name] not in chosen:
-            chosen.append(by_name[name])
-    if not chosen:
-        raise SystemExit("Error: --shapes is empty; name at least one mesh, e.g. --shapes ball")
-    return [(i, files[i]) for i in chosen]
 
 
 def bbox_diagonal(vertices: np.ndarray) -> float:

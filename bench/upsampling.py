@@ -29,14 +29,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NoReturn
+
 
 import numpy as np
 
 import baselines
+from common import fail, list_meshes, select_shapes
 from puup import defaults, metrics
 from puup.errors import InputError
-from puup.io import MESH_SUFFIXES, read_mesh
+from puup.io import read_mesh
 from puup.sampling import normalise_mesh_vertices, sample_poisson_disk, sample_surface_points
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,39 +78,6 @@ PROTOCOLS = (
 # ----------------------------------------------------------------------------- inputs
 
 
-def fail(message: str) -> NoReturn:
-    """Exit 2 with ``Error: message`` on stderr (a bad option or file the user can fix)."""
-    print(f"Error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def list_meshes(folder: Path) -> list[Path]:
-    """The mesh files of ``folder``, sorted by name (the index of a shape seeds its samples)."""
-    if not folder.is_dir():
-        fail(f"mesh folder {folder} does not exist; pass --meshes DIR")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
-    if not files:
-        fail(f"mesh folder {folder} has no {', '.join(MESH_SUFFIXES)} files")
-    return files
-
-
-def select_shapes(files: list[Path], names: str | None) -> list[tuple[int, Path]]:
-    """``(index in files, path)`` of the shapes named in ``names`` ("a,b": stems or file
-    names), or of all; exits 2 naming an unknown shape."""
-    if names is None:
-        return list(enumerate(files))
-    by_name = {p.stem: i for i, p in enumerate(files)} | {p.name: i for i, p in enumerate(files)}
-    chosen = []
-    for name in (n.strip() for n in names.split(",") if n.strip()):
-        if name not in by_name:
-            close = difflib.get_close_matches(name, [p.stem for p in files], n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            fail(f"--shapes: no mesh {name!r} in {files[0].parent}{hint}")
-        if by_name[name] not in chosen:
-            chosen.append(by_name[name])
-    if not chosen:
-        fail("--shapes is empty; name at least one mesh, e.g. --shapes ball")
-    return [(i, files[i]) for i in chosen]
 
 
 def protocol_samples(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, index: int, seed: int):

@@ -1,0 +1,45 @@
+"""Helpers shared by the benchmark scripts: picking val meshes, exiting on bad options."""
+
+from __future__ import annotations
+
+import difflib
+import sys
+from pathlib import Path
+from typing import NoReturn
+
+from puup.io import MESH_SUFFIXES
+
+
+def fail(message: str) -> NoReturn:
+    """Exit 2 with ``Error: message`` on stderr (a bad option or file the user can fix)."""
+    print(f"Error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def list_meshes(folder: Path) -> list[Path]:
+    """The mesh files of ``folder``, sorted by name (the index of a shape seeds its samples)."""
+    if not folder.is_dir():
+        fail(f"mesh folder {folder} does not exist; pass --meshes DIR")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        fail(f"mesh folder {folder} has no {', '.join(MESH_SUFFIXES)} files")
+    return files
+
+
+def select_shapes(files: list[Path], names: str | None) -> list[tuple[int, Path]]:
+    """``(index in files, path)`` of the shapes named in ``names`` ("a,b": stems or file
+    names), or of all; exits 2 naming an unknown shape."""
+    if names is None:
+        return list(enumerate(files))
+    by_name = {p.stem: i for i, p in enumerate(files)} | {p.name: i for i, p in enumerate(files)}
+    chosen = []
+    for name in (n.strip() for n in names.split(",") if n.strip()):
+        if name not in by_name:
+            close = difflib.get_close_matches(name, [p.stem for p in files], n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            fail(f"--shapes: no mesh {name!r} in {files[0].parent}{hint}")
+        if by_name[name] not in chosen:
+            chosen.append(by_name[name])
+    if not chosen:
+        fail("--shapes is empty; name at least one mesh, e.g. --shapes ball")
+    return [(i, files[i]) for i in chosen]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import difflib
+import platform
 import sys
 from pathlib import Path
 from typing import NoReturn
@@ -43,3 +44,14 @@ def select_shapes(files: list[Path], names: str | None) -> list[tuple[int, Path]
     if not chosen:
         fail("--shapes is empty; name at least one mesh, e.g. --shapes ball")
     return [(i, files[i]) for i in chosen]
+
+
+def cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo (for the benchmarks' "measured on" line)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

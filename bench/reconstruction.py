@@ -30,7 +30,6 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import shlex
 import sys
 import time
@@ -39,7 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common import list_meshes, select_shapes
+from common import cpu_name as _cpu_name, list_meshes, select_shapes
 from puup import defaults, metrics
 from puup.errors import InputError
 from puup.io import Mesh, read_mesh
@@ -478,16 +477,6 @@ def main(argv=None) -> int:
             print(f"- [{'x' if ok else ' '}] {label}")
     log(f"Done in {minutes:.1f} min ({len(shapes)} shapes, {len(args.noise)} noise levels)")
     return 0
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ import difflib
 import hashlib
 import json
 import os
-import platform
 import shlex
 import sys
 import time
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 import baselines
-from common import fail, list_meshes, select_shapes
+from common import cpu_name as _cpu_name, fail, list_meshes, select_shapes
 from puup import defaults, metrics
 from puup.errors import InputError
 from puup.io import read_mesh
@@ -384,16 +383,6 @@ def main(argv=None) -> int:
 def _shown_path(path: Path) -> str:
     path = Path(path).resolve()
     return os.path.relpath(path, ROOT) if path.is_relative_to(ROOT) else str(path)
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _version(package: str) -> str:

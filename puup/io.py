@@ -375,6 +375,19 @@ def _current_umask() -> int:
     return mask
 
 
+def _binary_table_writer(header: str, fields: list, n: int) -> Callable[[BinaryIO], None]:
+    """A writer of an ASCII ``header`` then ``n`` packed records of ``fields`` [(name, dtype code, values)]."""
+    table = np.empty(n, dtype=[(name, code) for name, code, _ in fields])
+    for name, _, values in fields:
+        table[name] = values
+
+    def write(file: BinaryIO) -> None:
+        file.write(header.encode("ascii"))
+        file.write(table.tobytes())
+
+    return write
+
+
 def _write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
     """Run ``write`` on a temporary file beside ``path``, then rename it over ``path``.
 
@@ -659,15 +672,7 @@ def _ply_writer(points: np.ndarray, attributes: dict[str, np.ndarray]) -> Callab
         + [f"property {ply_names[code]} {name}\n" for name, code, _ in fields]
         + ["end_header\n"]
     )
-    table = np.empty(len(points), dtype=[(name, code) for name, code, _ in fields])
-    for name, _, values in fields:
-        table[name] = values
-
-    def write(file: BinaryIO) -> None:
-        file.write(header.encode("ascii"))
-        file.write(table.tobytes())
-
-    return write
+    return _binary_table_writer(header, fields, len(points))
 
 
 # ----------------------------------------------------------------------------------------
@@ -1033,15 +1038,7 @@ def _pcd_writer(points: np.ndarray, attributes: dict[str, np.ndarray]) -> Callab
         f"COUNT {' '.join('1' for _ in fields)}\n"
         f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
     )
-    table = np.empty(n, dtype=[(name, code) for name, code, _ in fields])
-    for name, _, values in fields:
-        table[name] = values
-
-    def write(file: BinaryIO) -> None:
-        file.write(header.encode("ascii"))
-        file.write(table.tobytes())
-
-    return write
+    return _binary_table_writer(header, fields, n)
 
 
 # ----------------------------------------------------------------------------------------

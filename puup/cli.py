@@ -16,6 +16,7 @@ from typing import Optional
 import typer
 from rich.console import Console
 
+from puup import defaults
 from puup.errors import InputError
 
 app = typer.Typer(
@@ -237,7 +238,6 @@ def info(
         err_console.print("All metadata: puup info --json")
 
 # ------------------------------------------------------------------ eval
-from puup import defaults as _eval_defaults  # noqa: E402 - light module: the defaults shown in --help
 
 EVAL_INPUT_PANEL = "Input"
 EVAL_METRIC_PANEL = "Metrics"
@@ -305,11 +305,11 @@ def eval_command(
         rich_help_panel=EVAL_INPUT_PANEL, show_default=False,
     ),
     disks: int = typer.Option(
-        _eval_defaults.NUC_DISKS, "--disks", "-D", min=1, help="NUC disks per shape (PU-Net: 1000).",
+        defaults.NUC_DISKS, "--disks", "-D", min=1, help="NUC disks per shape (PU-Net: 1000).",
         rich_help_panel=EVAL_METRIC_PANEL,
     ),
     seed: int = typer.Option(
-        _eval_defaults.SEED, "--seed", help="Seed of the disk centres (and EMD subsets); same seed, same numbers.",
+        defaults.SEED, "--seed", help="Seed of the disk centres (and EMD subsets); same seed, same numbers.",
         rich_help_panel=EVAL_METRIC_PANEL,
     ),
     normalise: bool = typer.Option(
@@ -388,7 +388,6 @@ def eval_command(
             )
 
 # ------------------------------------------------------------------ reconstruct
-from puup import defaults as _reconstruct_defaults  # noqa: E402 - light module: the defaults shown in --help
 
 NORMALS_PANEL = "Normals"
 POISSON_PANEL = "Poisson"
@@ -406,24 +405,24 @@ def reconstruct(
         rich_help_panel=NORMALS_PANEL,
     ),
     orient_k: int = typer.Option(
-        _reconstruct_defaults.ORIENT_K, "--orient-k", help="Neighbours of the graph along which orientation propagates.",
+        defaults.ORIENT_K, "--orient-k", help="Neighbours of the graph along which orientation propagates.",
         rich_help_panel=NORMALS_PANEL,
     ),
     depth: int = typer.Option(
-        _reconstruct_defaults.POISSON_DEPTH, "--depth", "-d", help=f"Poisson octree depth, 1..{_reconstruct_defaults.POISSON_MAX_DEPTH}: +1 doubles the resolution.",
+        defaults.POISSON_DEPTH, "--depth", "-d", help=f"Poisson octree depth, 1..{defaults.POISSON_MAX_DEPTH}: +1 doubles the resolution.",
         rich_help_panel=POISSON_PANEL,
     ),
     scale: float = typer.Option(
-        _reconstruct_defaults.POISSON_SCALE, "--scale", help="Reconstruction cube over the points' bounding cube (>= 1).",
+        defaults.POISSON_SCALE, "--scale", help="Reconstruction cube over the points' bounding cube (>= 1).",
         rich_help_panel=POISSON_PANEL,
     ),
     linear_fit: bool = typer.Option(False, "--linear-fit", help="Place surface vertices by linear interpolation.", rich_help_panel=POISSON_PANEL),
     trim_quantile: float = typer.Option(
-        _reconstruct_defaults.TRIM_QUANTILE, "--trim-quantile", help="Remove this fraction of lowest-density vertices (0 disables).",
+        defaults.TRIM_QUANTILE, "--trim-quantile", help="Remove this fraction of lowest-density vertices (0 disables).",
         rich_help_panel=POISSON_PANEL,
     ),
     threads: int = typer.Option(
-        _reconstruct_defaults.POISSON_THREADS, "--threads", "-t",
+        defaults.POISSON_THREADS, "--threads", "-t",
         help="Poisson solver threads: more is faster, but only 1 gives the same mesh bit for bit.",
         rich_help_panel=POISSON_PANEL,
     ),
@@ -498,8 +497,11 @@ def train(
     loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
     jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
     nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
+    fps_inputs: float = typer.Option(defaults.TRAIN_FPS_INPUTS, "--fps-inputs", help="Fraction of patches whose input is an evenly spaced (farthest-point) subset.", rich_help_panel="Recipe"),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from the weights of this checkpoint (.pt of the same recipe), e.g. to fine-tune.", rich_help_panel="Run", show_default=False),
     patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help="Patches cut from each mesh [default: 100].", rich_help_panel="Recipe", show_default=False),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads.", rich_help_panel="Run", show_default=False),
+    export: bool = typer.Option(True, "--export/--no-export", help="Export best.pt to RUNS/NAME/model.onnx at the end.", rich_help_panel="Run"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.", rich_help_panel="Run"),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel="Run"),
 ):
@@ -519,17 +521,29 @@ def train(
             val = data.parent / "val"
         if val is not None and not val.is_dir():
             raise InputError(f"--val {val} is not a folder")
+        if not (0 <= nonuniform <= 1 and 0 <= fps_inputs <= 1 and nonuniform + fps_inputs <= 1):
+            raise InputError(f"--nonuniform ({nonuniform}) and --fps-inputs ({fps_inputs}) must be in [0, 1] and sum to at most 1")
+        if init is not None and not init.is_file():
+            raise InputError(f"--init {init} is not a file; give a checkpoint such as runs/NAME/best.pt")
         if loss is not None and loss not in ("emd", "chamfer"):
             raise InputError(f"--loss must be emd or chamfer, got {loss!r}")
         opts = TrainOptions(
             data_dir=data, name=name, runs_dir=runs, config=config, max_minutes=max_minutes, steps=steps, resume=resume,
             seed=seed, device=device, val_dir=val, val_every=val_every, batch_size=batch_size, learning_rate=lr, loss=loss,
-            jitter=jitter, nonuniform=nonuniform, patches_per_mesh=patches_per_mesh, threads=threads,
+            jitter=jitter, nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
+            export=export,
         )
         try:
             opts.resolved()
         except ValueError as exc:
             raise InputError(f"--config: {exc}") from None
+        if init is not None and not resume:
+            from training.loop import load_init_checkpoint
+
+            try:
+                load_init_checkpoint(init, opts.resolved())
+            except ValueError as exc:
+                raise InputError(str(exc)) from None
         run_dir = runs / name
         if run_dir.exists() and any(run_dir.iterdir()) and not resume:
             raise InputError(f"run folder {run_dir} exists; pass --resume to continue it or choose another --name")
@@ -552,14 +566,13 @@ def train(
 
         with progress:
             result = run_training(opts, on_step=on_step, log=log)
-        sys.stdout.write(f"{result.model_path}\n")
+        sys.stdout.write(f"{result.model_path or result.run_dir / 'best.pt'}\n")
         if not quiet:
             cd = result.best.get("val_cd")
             score = f", best val CD {cd * 1e3:.3f}e-3 at step {result.best.get('step')}" if cd is not None else ""
-            err_console.print(
-                f"Trained {result.steps} steps in {result.seconds / 60:.1f} min{score} -> "
-                f"puup upsample SCAN --model {result.model_path}"
-            )
+            after = (f"puup upsample SCAN --model {result.model_path}" if result.model_path
+                     else f"python -m export {result.run_dir / 'best.pt'} -o model.onnx")
+            err_console.print(f"Trained {result.steps} steps in {result.seconds / 60:.1f} min{score} -> {after}")
 
 
 def main() -> None:  # pragma: no cover - console entry point

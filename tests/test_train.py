@@ -91,3 +91,31 @@ def test_train_rejects_missing_folder(tmp_path):
 def test_train_rejects_unknown_config(mesh_folders, tmp_path):
     res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--config", "huge", "--runs", str(tmp_path)])
     assert res.exit_code == 2 and "unknown config 'huge'" in res.stderr
+
+
+def test_init_starts_a_new_run_from_checkpoint_weights(trained_run, mesh_folders, tmp_path):
+    import torch
+
+    run, _, _ = trained_run
+    args = ["train", str(mesh_folders / "train"), "--runs", str(tmp_path), "--name", "warm", "--steps", "0",
+            "--batch-size", "2", "--patches-per-mesh", "3", "--quiet", "--init", str(run / "best.pt"), "--no-export"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.stderr + str(res.exception)
+    source = torch.load(run / "best.pt", weights_only=False)["model"]
+    warm = torch.load(tmp_path / "warm" / "last.pt", weights_only=False)
+    assert warm["step"] == 0
+    assert all(torch.equal(source[k], warm["model"][k]) for k in source)
+
+
+def test_init_rejects_missing_file_and_other_recipe(trained_run, mesh_folders, tmp_path):
+    run, _, _ = trained_run
+    base = ["train", str(mesh_folders / "train"), "--runs", str(tmp_path), "--steps", "1", "--quiet"]
+    res = runner.invoke(app, [*base, "--name", "a", "--init", str(tmp_path / "none.pt")])
+    assert res.exit_code == 2 and "--init" in res.stderr and "is not a file" in res.stderr
+    res = runner.invoke(app, [*base, "--name", "b", "--init", str(run / "best.pt"), "--config", "paper"])
+    assert res.exit_code == 2 and "different network" in res.stderr
+
+
+def test_train_rejects_input_fractions_over_one(mesh_folders, tmp_path):
+    res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--runs", str(tmp_path), "--nonuniform", "0.6", "--fps-inputs", "0.5"])
+    assert res.exit_code == 2 and "sum to at most 1" in res.stderr

@@ -18,17 +18,20 @@ from training.data import (
     build_mesh_patches,
     build_patches,
     find_geodesic_ball,
+    fps_subset_keys,
     has_consistent_winding,
     input_subset_keys,
     normalize_mesh,
     normalize_patch_pair,
     random_rotations,
     refine_triangles,
+    sample_farthest_points,
     sample_surface_points,
 )
 
 # Small patches keep every test here quick; the algorithm does not depend on the size.
-SMALL = PatchSettings(gt_points=128, patches_per_mesh=4)
+# Radii fixed here (not the defaults), so the strip below stays narrower than every patch.
+SMALL = PatchSettings(gt_points=128, patches_per_mesh=4, radii=(0.15, 0.2, 0.25, 0.3))
 
 
 def assert_close(actual, expected, *, atol=1e-6, rtol=1e-6):
@@ -450,6 +453,30 @@ def test_sample_batch_is_reproducible(patches):
     assert not np.array_equal(a.gts, c.gts)
 
 
+def test_fps_subset_keys_rank_the_farthest_point_subset_first(patches):
+    points = patches[0].astype(np.float64)
+    keys = fps_subset_keys(points, 64, np.random.default_rng(3))
+    start = int(np.random.default_rng(3).integers(len(points)))
+    expected = sample_farthest_points(points, 64, start=start)
+    assert keys.shape == (256,) and np.isneginf(keys).sum() == 256 - 64
+    assert np.array_equal(np.argsort(-keys, kind="stable")[:64], expected)
+    with pytest.raises(ValueError, match=r"n must be in \[1, 256\], got 0"):
+        fps_subset_keys(points, 0, np.random.default_rng(0))
+
+
+def test_fps_inputs_are_evenly_spaced(patches):
+    # Farthest-point subsets keep every pair at least the final FPS spacing apart; random ones clump.
+    def min_spacing(settings):
+        batch = PatchSampler(patches, settings).sample_batch(np.random.default_rng(0), 8)
+        return np.array([cKDTree(x).query(x, k=2)[0][:, 1].min() for x in batch.inputs])
+
+    even, random = min_spacing(SamplerSettings(fps_fraction=1.0)), min_spacing(SamplerSettings())
+    assert even.min() > 2 * random.max()
+    batch = PatchSampler(patches, SamplerSettings(fps_fraction=1.0)).sample_batch(np.random.default_rng(0), 4)
+    for inputs, gts in zip(batch.inputs, batch.gts):
+        assert nearest_distance(inputs, gts).max() < 1e-5 and fps_violation(inputs) < 1e-5
+
+
 def test_sample_batch_augments_by_a_similarity(patches):
     # One patch, drawn twice: gts differ by a rotation + scale only, so pairwise distance ratios agree.
     sampler = PatchSampler(patches[:1])
@@ -531,6 +558,8 @@ def test_patch_sampler_rejects_batch_size(patches):
         ({"scale_range": (1.2, 0.8)}, "scale_range must satisfy 0 < low <= high"),
         ({"jitter_sigma": -0.1}, "shift_max and jitter_sigma must be >= 0"),
         ({"nonuniform_fraction": 1.5}, r"nonuniform_fraction must be in \[0, 1\], got 1.5"),
+        ({"fps_fraction": -0.1}, r"fps_fraction must be in \[0, 1 - nonuniform_fraction\], got -0.1"),
+        ({"fps_fraction": 0.6, "nonuniform_fraction": 0.5}, "fps_fraction must be in .* with nonuniform_fraction 0.5"),
         ({"bump_sigma_range": (0.0, 0.5)}, "bump_sigma_range must satisfy"),
         ({"bump_floor": 0.0}, r"bump_floor must be in \(0, 1\], got 0.0"),
     ],

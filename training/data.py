@@ -60,7 +60,10 @@ GT_POINTS = 1024
 # Patches per mesh when not scaled by area: PU-Net cuts 100 patches from each of its 40 meshes.
 PATCHES_PER_MESH = 100
 # Geodesic patch radii in normalised-mesh units (mesh in the unit sphere); one drawn per patch, so scales vary.
-PATCH_RADII = (0.15, 0.2, 0.25, 0.3)
+# They span the patches puup upsample cuts: a 256-point patch of a 2048-point shape covers 1/8 of its area,
+# a flat-disk radius of 0.30-0.59 (10th-90th percentile) on the train meshes, and of a 5000-point one 0.19-0.37.
+# (Version 1 used 0.15-0.3; the model then met more curvature per patch at inference than in training.)
+PATCH_RADII = (0.2, 0.3, 0.4, 0.5, 0.6)
 # Dense candidates per kept gt point for a flat disk of the patch radius: 4 leaves FPS room to space points evenly.
 CANDIDATE_FACTOR = 4.0
 # Neighbours per node of the geodesic graph: 10 keeps the graph connected and the path overestimate at a few percent.
@@ -91,6 +94,9 @@ JITTER_SIGMA = 0.0
 JITTER_CLIP_SIGMAS = 3.0
 # Fraction of patches per batch whose input subset is drawn non-uniformly (0 = the paper's uniform subsets).
 NONUNIFORM_FRACTION = 0.0
+# Fraction of patches per batch whose input is a farthest-point (Poisson-disk-like) subset of the gt from a random
+# start instead of a uniform random one: evenly spaced scans and the 2048 Poisson-disk test inputs look like these.
+FPS_INPUT_FRACTION = 0.0
 # Range of the Gaussian density bump's sigma for non-uniform subsets, in gt-patch units.
 BUMP_SIGMA_RANGE = (0.3, 0.8)
 # Relative density floor of a non-uniform subset, so no part of the patch is left empty.
@@ -674,6 +680,18 @@ def input_subset_keys(
     return keys
 
 
+def fps_subset_keys(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Keys whose descending order starts with the farthest-point subset of size ``n`` of
+    ``points (N, 3)`` grown from a random start, in FPS order; the other points get -inf.
+    Returns ``(N,) float64``."""
+    if not 1 <= n <= len(points):
+        raise ValueError(f"n must be in [1, {len(points)}], got {n!r}")
+    keys = np.full(len(points), -np.inf)
+    order = sample_farthest_points(points, n, start=int(rng.integers(len(points))))
+    keys[order] = np.arange(n, 0, -1, dtype=np.float64)
+    return keys
+
+
 @dataclass(frozen=True)
 class SamplerSettings:
     """How :class:`PatchSampler` turns gt patches into (input, gt) pairs."""
@@ -685,6 +703,7 @@ class SamplerSettings:
     jitter_sigma: float = JITTER_SIGMA
     jitter_clip_sigmas: float = JITTER_CLIP_SIGMAS
     nonuniform_fraction: float = NONUNIFORM_FRACTION
+    fps_fraction: float = FPS_INPUT_FRACTION
     bump_sigma_range: tuple[float, float] = BUMP_SIGMA_RANGE
     bump_floor: float = BUMP_FLOOR
 
@@ -701,6 +720,11 @@ class SamplerSettings:
             )
         if not 0 <= self.nonuniform_fraction <= 1:
             raise ValueError(f"nonuniform_fraction must be in [0, 1], got {self.nonuniform_fraction!r}")
+        if not 0 <= self.fps_fraction <= 1 or self.nonuniform_fraction + self.fps_fraction > 1:
+            raise ValueError(
+                f"fps_fraction must be in [0, 1 - nonuniform_fraction], got {self.fps_fraction!r} "
+                f"with nonuniform_fraction {self.nonuniform_fraction!r}"
+            )
         if not 0 < self.bump_sigma_range[0] <= self.bump_sigma_range[1]:
             raise ValueError(f"bump_sigma_range must satisfy 0 < low <= high, got {self.bump_sigma_range!r}")
         if not 0 < self.bump_floor <= 1:
@@ -742,7 +766,8 @@ class PatchSampler:
 
         Patches are drawn without replacement (with replacement when ``batch_size`` > P).
         Per patch: a random ``n_in`` subset (non-uniform for a ``nonuniform_fraction`` of
-        patches), FPS-ordered from its first point; then one random rotation (uniform on
+        patches, the farthest-point subset from a random start for an ``fps_fraction``),
+        FPS-ordered from its first point; then one random rotation (uniform on
         SO(3)), scale and shift applied to input and gt alike; Gaussian jitter on the input
         only; finally joint normalisation by the input's centroid and radius.
         """
@@ -751,11 +776,15 @@ class PatchSampler:
         s = self.settings
         index = rng.choice(len(self.patches), size=batch_size, replace=batch_size > len(self.patches))
         gts = self.patches[index]
-        bump = rng.random(batch_size) < s.nonuniform_fraction
+        kind = rng.random(batch_size)
+        bump = kind < s.nonuniform_fraction
+        fps = (kind >= s.nonuniform_fraction) & (kind < s.nonuniform_fraction + s.fps_fraction)
         keys = np.stack(
             [
-                input_subset_keys(g, rng, bump=bool(m), sigma_range=s.bump_sigma_range, floor=s.bump_floor)
-                for g, m in zip(gts, bump)
+                fps_subset_keys(g, self.n_in, rng)
+                if f
+                else input_subset_keys(g, rng, bump=bool(m), sigma_range=s.bump_sigma_range, floor=s.bump_floor)
+                for g, m, f in zip(gts, bump, fps)
             ]
         )
         inputs = self._inputs_from_keys(gts, keys).astype(np.float64)

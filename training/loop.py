@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from puup import defaults
 from training.config import CONFIGS, TrainConfig
 
 # Fraction of the initial learning rate the cosine schedule decays to at the end of a budget.
@@ -34,6 +35,8 @@ VAL_INPUT_POINTS = 2048
 EMD_WORKERS = 2
 # Seed of the validation inputs and ground truths (fixed, so scores compare across runs).
 VAL_SEED = 1234
+# Fraction of training inputs that are farthest-point subsets of the gt (see puup.defaults).
+FPS_INPUTS = defaults.TRAIN_FPS_INPUTS
 
 
 @dataclass
@@ -56,6 +59,8 @@ class TrainOptions:
     loss: str | None = None
     jitter: float = 0.0
     nonuniform: float = 0.0
+    fps_inputs: float = FPS_INPUTS
+    init: Path | None = None
     patches_per_mesh: int | None = None
     cache_dir: Path | None = None
     threads: int | None = None
@@ -143,6 +148,20 @@ def _data_digest(data_dir: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def load_init_checkpoint(path: Path, cfg: TrainConfig, *, device: str = "cpu") -> dict:
+    """The checkpoint at ``path`` (a ``.pt`` written by train), checked to hold a network
+    of ``cfg``'s shape; raises ValueError naming what differs."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:  # torch raises several types for non-checkpoints
+        raise ValueError(f"--init {path} is not a puup training checkpoint ({type(exc).__name__})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"--init {path} is not a puup training checkpoint (no model and config)")
+    if ckpt["config"].get("network") != cfg.network.to_dict():
+        raise ValueError(f"--init {path} has a different network than this recipe; use a checkpoint of the same --config")
+    return ckpt
+
+
 def _lr_at(progress: float, base: float) -> float:
     """Cosine decay from base to LR_FLOOR * base over progress in [0, 1]."""
     p = min(max(progress, 0.0), 1.0)
@@ -185,7 +204,9 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         f"{', cached' if patch_set.from_cache else ''})")
     sampler = PatchSampler(
         patch_set.patches,
-        SamplerSettings(rate=net_cfg.rate, jitter_sigma=opts.jitter, nonuniform_fraction=opts.nonuniform),
+        SamplerSettings(
+            rate=net_cfg.rate, jitter_sigma=opts.jitter, nonuniform_fraction=opts.nonuniform, fps_fraction=opts.fps_inputs
+        ),
     )
     if net_cfg.num_points != sampler.n_in:
         raise ValueError(f"config {opts.config}: patches give {sampler.n_in} input points, network expects {net_cfg.num_points}")
@@ -195,6 +216,10 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     optimiser = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(opts.seed)
     step, elapsed_before, best = 0, 0.0, {}
+    if opts.init is not None and not opts.resume:
+        init = load_init_checkpoint(opts.init, cfg, device=opts.device)
+        model.load_state_dict(init["model"])
+        log(f"initialised from {opts.init} (step {init.get('step')}); optimiser and schedule start fresh")
     if opts.resume:
         ckpt = torch.load(last_path, map_location=opts.device, weights_only=False)
         model.load_state_dict(ckpt["model"])

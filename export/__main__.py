@@ -1,20 +1,26 @@
-"""python -m export CHECKPOINT -o MODEL.onnx: export a training checkpoint to ONNX."""
+"""python -m export CHECKPOINT -o MODEL.onnx [--int8]: export a training checkpoint to ONNX."""
 
 from __future__ import annotations
 
 import argparse
 
 from export.onnx_export import export_onnx, load_checkpoint_model
+from export.quantize import int8_path, quantize_model
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(prog="python -m export", description=__doc__)
     parser.add_argument("checkpoint", help="a checkpoint written by puup train (runs/NAME/*.pt)")
     parser.add_argument("-o", "--output", required=True, help="where to write the .onnx file")
+    parser.add_argument("--int8", action="store_true", help="also write an 8-bit copy beside it (NAME_int8.onnx)")
     args = parser.parse_args()
     model, ckpt = load_checkpoint_model(args.checkpoint)
     report = export_onnx(model, args.output, provenance=ckpt.get("provenance"), metrics=ckpt.get("metrics"))
     print(f"Wrote {args.output} (onnxruntime vs torch max |diff| {report.max_abs_diff:.2g} <= {report.tolerance:g})")
+    if args.int8:
+        small = int8_path(args.output)
+        q = quantize_model(args.output, small)
+        print(f"Wrote {small} (int8 vs fp32 max |diff| {q.max_abs_diff:.2g}, mean {q.mean_abs_diff:.2g} <= {q.tolerance:g})")
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ def build_metadata(config: NetworkConfig, provenance: dict | None = None, metric
     return {
         "puup_format_version": FORMAT_VERSION,
         "architecture": "PU-Net (Yu et al., CVPR 2018)",
+        "precision": "fp32",
         "rate": config.rate,
         "patch_size": config.num_points,
         "input_name": "points",

@@ -82,6 +82,19 @@ def _default_output(input_path: Path, rate: float) -> Path:
     return input_path.with_name(f"{input_path.stem}_x{_format_rate(rate)}{input_path.suffix}")
 
 
+def _load_model(path: Optional[Path], precision: Optional[str], *, threads: Optional[int], device: str):
+    """The --model file (or the bundled one of --precision), checked against --precision."""
+    from puup.model import Model, default_model_path
+
+    if precision is not None and precision not in defaults.PRECISIONS:
+        raise InputError(f"--precision must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}")
+    net = Model(path if path is not None else default_model_path(precision or "fp32"), threads=threads, device=device)
+    if precision is not None and net.info.precision != precision:
+        hint = f"python -m export.quantize {net.path}" if precision == "int8" else "the original fp32 file"
+        raise InputError(f"--precision {precision}: model {net.path} is {net.info.precision}; use {hint}")
+    return net
+
+
 @app.command(no_args_is_help=True)
 def upsample(
     input: Path = typer.Argument(..., help="Point cloud to upsample: .ply, .xyz/.txt/.pts, .pcd or .las/.laz.", show_default=False),
@@ -101,7 +114,16 @@ def upsample(
         None, "--threads", "-t", min=1, help="CPU threads for onnxruntime [default: all cores].", rich_help_panel=MODEL_PANEL,
         show_default=False,
     ),
+    precision: Optional[str] = typer.Option(
+        None, "--precision", help="fp32, or int8: the bundled model's 8-bit copy, about 2x faster on CPU "
+        "(cost in docs/benchmarks.md) [default: the model file's].", rich_help_panel=MODEL_PANEL, show_default=False,
+    ),
+    device: str = typer.Option("cpu", "--device", help="cpu, or cuda (needs the onnxruntime-gpu package).", rich_help_panel=MODEL_PANEL),
     seed: int = typer.Option(0, "--seed", help="Seed of the FPS start points; same seed, same output.", rich_help_panel=MODEL_PANEL),
+    refine: bool = typer.Option(
+        True, "--refine/--no-refine", help="Project the network's points onto a quadric fitted to the input's nearest points "
+        "(halves their distance to the surface; docs/usage.md).", rich_help_panel=MODEL_PANEL,
+    ),
     output: Optional[Path] = typer.Option(
         None, "--output", "-o", help="Output file; the extension picks the format \\[default: INPUT_x<rate> beside the input].",
         rich_help_panel=OUTPUT_PANEL, show_default=False,
@@ -127,7 +149,6 @@ def upsample(
     import time
 
     from puup.io import point_format, read_points, write_points
-    from puup.model import Model
     from puup.upsample import carry_attributes, plan_passes, upsample_points
 
     with handle_errors(verbose):
@@ -135,7 +156,7 @@ def upsample(
         point_format(input)
         if output is not None:
             point_format(output)
-        net = Model(model, threads=threads)
+        net = _load_model(model, precision, threads=threads, device=device)
         cloud = read_points(input)
         plans = plan_passes(len(cloud.points), net.rate, rate=rate, iters=iters)
         total_rate = rate if rate is not None else plans[-1].n_out / len(cloud.points)
@@ -161,7 +182,9 @@ def upsample(
                 progress.update(task, completed=done, total=total)
 
         try:
-            result = upsample_points(cloud.points, net, rate=rate, iters=iters, seed=seed, on_pass=on_pass, on_batch=on_batch)
+            result = upsample_points(
+                cloud.points, net, rate=rate, iters=iters, seed=seed, refine=refine, on_pass=on_pass, on_batch=on_batch
+            )
         finally:
             if progress is not None:
                 progress.stop()
@@ -172,7 +195,8 @@ def upsample(
         if as_json:
             print_json({
                 "output": str(written), "input_points": len(cloud.points), "dropped_nonfinite": cloud.n_dropped,
-                "output_points": len(result.points), "rate": total_rate, "model": str(net.path), "seconds": seconds,
+                "output_points": len(result.points), "rate": total_rate, "model": str(net.path), "precision": net.info.precision, "refine": refine,
+                "device": net.device, "seconds": seconds,
                 "passes": [vars(p) for p in result.passes], "attributes": sorted(attributes),
             })
         else:
@@ -220,6 +244,7 @@ def info(
             ("format version", meta["puup_format_version"]),
             ("architecture", meta.get("architecture", "")),
             ("rate", f"x{meta['rate']}"),
+            ("precision", net.info.precision),
             ("patch size", f"{meta['patch_size']} points in, {meta['rate'] * meta['patch_size']} out"),
             ("normalisation", meta["normalisation"].get("type")),
             ("input ordering", meta["input_ordering"].get("type")),

@@ -10,6 +10,15 @@ PATCH_OVERLAP = 2.0
 # Fewest finite points `puup upsample` accepts: below this a patch has no surface to
 # learn from and unit-sphere normalisation is ill-defined.
 MIN_POINTS = 16
+# Surface projection after each pass (geometry.project_to_surface): input neighbours of each new point that
+# the local quadric is fitted to. On meshes/val, 8-16 all halve the point-to-surface distance; 10 balances
+# protocol A (fewer is better: less smoothing of sharp parts) and B (more is better: random inputs are noisier).
+REFINE_NEIGHBOURS = 10
+# Largest move of the projection, in units of the point's distance to its nearest input point: a fit that
+# would move a point further (across a thin part, off an edge) is clamped, so the step cannot make things worse.
+REFINE_MAX_MOVE = 1.0
+# New points projected per chunk: bounds the (chunk, k, 6) least-squares arrays to ~50 MB.
+REFINE_CHUNK = 65536
 # Patches per onnxruntime call: measured best on 2 cores (see docs/benchmarks.md).
 BATCH_SIZE = 8
 
@@ -28,6 +37,12 @@ SEED = 0
 METADATA_FORMAT_VERSION = 1
 # The model bundled in the package.
 DEFAULT_MODEL_NAME = "punet_x4.onnx"
+# Its int8 copy (export/quantize.py): about twice as fast on CPU, quality cost in docs/benchmarks.md.
+DEFAULT_INT8_MODEL_NAME = "punet_x4_int8.onnx"
+# Weight precisions a model file may declare (metadata "precision"; files without the key are fp32).
+PRECISIONS = ("fp32", "int8")
+# Devices puup upsample runs on: onnxruntime's CPU provider, or CUDA with the onnxruntime-gpu package.
+DEVICES = ("cpu", "cuda")
 
 # --- metrics ------------------------------------------------------------------------
 # NUC disk areas as fractions of the surface area: PU-Net's Table 1 columns (0.2 ... 1.2 %).

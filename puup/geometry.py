@@ -115,3 +115,87 @@ def normalise_patches(patches: np.ndarray) -> Normalised:
 def denormalise_patches(points: np.ndarray, centers: np.ndarray, scales: np.ndarray) -> np.ndarray:
     """Inverse of `normalise_patches`: (B, M, 3) float32 -> (B, M, 3) float64 input units."""
     return points.astype(np.float64) * scales[:, None, None] + centers[:, None]
+
+
+def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float) -> np.ndarray:
+    """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k)."""
+    h = np.maximum(d[:, -1:], defaults.MIN_PATCH_RADIUS)
+    w = np.exp(-2.0 * (d / h) ** 2)
+    w /= w.sum(axis=1, keepdims=True)
+    centre = np.einsum("mk,mki->mi", w, nb)
+    rel = nb - centre[:, None]
+    _, vecs = np.linalg.eigh(np.einsum("mk,mki,mkj->mij", w, rel, rel))  # ascending eigenvalues
+    frame = vecs.transpose(0, 2, 1)  # rows: normal, minor tangent, major tangent
+    local = np.einsum("mki,mji->mkj", rel, frame) / h[:, :, None]  # (M, k, 3): z, y, x along frame rows, in units of h
+    z, y, x = local[..., 0], local[..., 1], local[..., 2]
+    basis = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)  # (M, k, 6)
+    ata = np.einsum("mk,mki,mkj->mij", w, basis, basis)
+    ata += np.eye(6) * 1e-9  # ridge: a collinear neighbourhood stays solvable (coordinates are O(1) here)
+    coef = np.linalg.solve(ata, np.einsum("mk,mki,mk->mi", w, basis, z)[..., None])[..., 0]
+    qz, qy, qx = np.einsum("mi,mji->jm", q - centre, frame) / h[:, 0]
+    height = coef[:, 0] * qx * qx + coef[:, 1] * qx * qy + coef[:, 2] * qy * qy + coef[:, 3] * qx + coef[:, 4] * qy + coef[:, 5]
+    limit = max_move * d[:, 0]
+    move = np.clip((height - qz) * h[:, 0], -limit, limit)
+    return q + move[:, None] * frame[:, 0]
+
+
+def project_to_surface(
+    queries: np.ndarray,
+    points: np.ndarray,
+    *,
+    k: int = defaults.REFINE_NEIGHBOURS,
+    max_move: float = defaults.REFINE_MAX_MOVE,
+    chunk: int = defaults.REFINE_CHUNK,
+    workers: int = -1,
+) -> np.ndarray:
+    """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
+
+    Moving least squares of degree 2 (Levin; Alexa et al. 2003, point set surfaces): the
+    neighbours, weighted by ``exp(-2 (d / d_k)^2)`` (d_k: distance of the k-th), give a
+    weighted centroid and PCA frame; a height field ``z = f(x, y)`` of degree 2 is fitted
+    in that frame by weighted least squares, and the query moves along the frame's normal
+    onto it, by at most ``max_move`` times its distance to the nearest point.
+    queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
+    float64, N >= k, the surface samples they came from. Returns (M, 3) float64; the
+    result does not depend on ``chunk`` or ``workers``.
+    """
+    _check_points(queries, "queries")
+    _check_points(points)
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 6 <= k <= len(points):
+        raise ValueError(f"k must be an int in [6, {len(points)}] (a quadric has 6 coefficients), got {k!r}")
+    if not max_move >= 0:
+        raise ValueError(f"max_move must be >= 0, got {max_move!r}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk!r}")
+    from scipy.spatial import cKDTree  # heavy import, only here
+
+    tree = cKDTree(points)
+    out = np.empty(queries.shape, np.float64)
+    for lo in range(0, len(queries), chunk):
+        q = np.asarray(queries[lo : lo + chunk], np.float64)
+        d, i = tree.query(q, k=int(k), workers=workers)
+        out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move)
+    return out
+
+
+def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.REFINE_NEIGHBOURS,
+                             max_move: float = defaults.REFINE_MAX_MOVE) -> np.ndarray:
+    """Reference for project_to_surface: one query at a time, brute-force neighbours,
+    numpy.linalg.lstsq on sqrt-weighted rows."""
+    out = np.empty(queries.shape, np.float64)
+    for m, q in enumerate(np.asarray(queries, np.float64)):
+        dist = np.linalg.norm(points - q, axis=1)
+        idx = np.argsort(dist, kind="stable")[:k]
+        nb, d = points[idx], dist[idx]
+        w = np.exp(-2.0 * (d / max(d[-1], defaults.MIN_PATCH_RADIUS)) ** 2)
+        w /= w.sum()
+        centre = w @ nb
+        _, vecs = np.linalg.eigh((w[:, None] * (nb - centre)).T @ (nb - centre))
+        normal, minor, major = vecs[:, 0], vecs[:, 1], vecs[:, 2]
+        x, y, z = (nb - centre) @ major, (nb - centre) @ minor, (nb - centre) @ normal
+        basis = np.column_stack([x * x, x * y, y * y, x, y, np.ones(k)])
+        coef = np.linalg.lstsq(basis * np.sqrt(w)[:, None], z * np.sqrt(w), rcond=None)[0]
+        qx, qy, qz = (q - centre) @ major, (q - centre) @ minor, (q - centre) @ normal
+        height = coef @ [qx * qx, qx * qy, qy * qy, qx, qy, 1.0]
+        out[m] = q + np.clip(height - qz, -max_move * d[0], max_move * d[0]) * normal
+    return out

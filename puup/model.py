@@ -33,11 +33,15 @@ class ModelInfo:
     normalisation: str
     input_ordering: str
     metadata: dict
+    precision: str = "fp32"
 
 
-def default_model_path() -> Path:
-    """The model bundled with the package."""
-    return Path(str(resources.files("puup.models").joinpath(defaults.DEFAULT_MODEL_NAME)))
+def default_model_path(precision: str = "fp32") -> Path:
+    """The model bundled with the package, or its int8 copy for ``precision="int8"``."""
+    if precision not in defaults.PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}")
+    name = defaults.DEFAULT_MODEL_NAME if precision == "fp32" else defaults.DEFAULT_INT8_MODEL_NAME
+    return Path(str(resources.files("puup.models").joinpath(name)))
 
 
 def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
@@ -67,7 +71,10 @@ def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
         raise InputError(f"model {path}: metadata key 'input_ordering' has unknown type {order!r}")
     if meta["rate"] < 2 or meta["patch_size"] < 8:
         raise InputError(f"model {path}: metadata rate={meta['rate']} patch_size={meta['patch_size']} are not usable")
-    return ModelInfo(path, meta["rate"], meta["patch_size"], norm, order, meta)
+    precision = meta.get("precision", "fp32")
+    if precision not in defaults.PRECISIONS:
+        raise InputError(f"model {path}: metadata key 'precision' is {precision!r}, not one of {', '.join(defaults.PRECISIONS)}")
+    return ModelInfo(path, meta["rate"], meta["patch_size"], norm, order, meta, precision)
 
 
 class Model:
@@ -77,12 +84,23 @@ class Model:
     returns ``(B, rate * patch_size, 3) float32``.
     """
 
-    def __init__(self, path: str | Path | None = None, *, threads: int | None = None):
+    def __init__(self, path: str | Path | None = None, *, threads: int | None = None, device: str = "cpu"):
         import onnxruntime as ort
 
         self.path = Path(path) if path is not None else default_model_path()
         if not self.path.is_file():
             raise InputError(f"model file {self.path} does not exist; check --model")
+        if device not in defaults.DEVICES:
+            raise InputError(f"--device must be one of {', '.join(defaults.DEVICES)}, got {device!r}")
+        providers = ["CPUExecutionProvider"]
+        if device == "cuda":
+            if "CUDAExecutionProvider" not in ort.get_available_providers():
+                raise InputError(
+                    "--device cuda needs onnxruntime with CUDA (pip uninstall onnxruntime && pip install onnxruntime-gpu) "
+                    "and a CUDA GPU; this onnxruntime has " + ", ".join(ort.get_available_providers())
+                )
+            providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+        self.device = device
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
@@ -90,7 +108,7 @@ class Model:
             options.intra_op_num_threads = threads
             options.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(self.path), options, providers=providers)
         except Exception as exc:  # onnxruntime raises its own exception types
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise InputError(f"model file {self.path} is not a loadable ONNX model ({first[:160]}); check --model") from None

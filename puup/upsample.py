@@ -11,7 +11,7 @@ import numpy as np
 
 from puup import defaults
 from puup.errors import InputError
-from puup.geometry import denormalise_patches, normalise_patches
+from puup.geometry import denormalise_patches, normalise_patches, project_to_surface
 from puup.model import Model
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
@@ -83,11 +83,14 @@ def upsample_pass(
     *,
     batch_size: int = defaults.BATCH_SIZE,
     start: int = 0,
+    refine: bool = True,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, PassStats]:
     """One pass: points (N, 3) float64 -> (n_out, 3) float64.
 
-    on_batch(done, total) is called after each batch of patches (progress bars).
+    refine: project the network's outputs onto the surface of the input points
+    (geometry.project_to_surface) before the FPS merge. on_batch(done, total) is called
+    after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
     tiling = extract_patches(points, model.patch_size, start=start)
@@ -109,6 +112,8 @@ def upsample_pass(
         filled += len(kept)
         if on_batch is not None:
             on_batch(min(lo + batch_size, total), total)
+    if refine:
+        candidates = project_to_surface(candidates, points)
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     cov = tiling.coverage
     stats = PassStats(len(points), n_out, total, len(candidates), float(cov.mean()), time.perf_counter() - t0)
@@ -140,13 +145,14 @@ def upsample_points(
     iters: int | None = None,
     seed: int = defaults.SEED,
     batch_size: int = defaults.BATCH_SIZE,
+    refine: bool = True,
     on_pass: Callable[[int, int, int], None] | None = None,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> UpsampleResult:
     """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
 
     seed picks the first FPS seed of each pass, so the same input, seed and model give
-    the same output bit for bit. on_pass(i, n_passes, n_patches_estimate) announces each pass.
+    the same output bit for bit. refine: see upsample_pass. on_pass(i, n_passes, n_patches_estimate) announces each pass.
     Raises InputError for fewer than defaults.MIN_POINTS points.
     """
     if points.ndim != 2 or points.shape[1] != 3:
@@ -164,7 +170,7 @@ def upsample_points(
         if on_pass is not None:
             on_pass(i, len(plans), plan.n_in)
         start = int(rng.integers(len(current)))
-        current, stats = upsample_pass(current, model, plan.n_out, batch_size=batch_size, start=start, on_batch=on_batch)
+        current, stats = upsample_pass(current, model, plan.n_out, batch_size=batch_size, start=start, refine=refine, on_batch=on_batch)
         result.passes.append(stats)
     result.points = current
     return result

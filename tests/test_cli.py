@@ -233,3 +233,21 @@ def test_las_round_trip_keeps_grid_crs_and_attributes(shared_data, tmp_path):
     grid = (out.points - np.asarray(out.source["las_offset"])) / np.asarray(out.source["las_scale"])
     assert np.abs(grid - np.round(grid)).max() < 1e-6
     assert sorted(out.attributes) == ["colors", "intensity"]
+
+
+def test_no_refine_and_precision_in_json_summary(cloud, tmp_path):
+    out = tmp_path / "o.xyz"
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out), "--json", "--no-refine", "--precision", "int8"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["refine"] is False and summary["precision"] == "int8" and summary["device"] == "cpu"
+    assert summary["model"].endswith("punet_x4_int8.onnx") and count_points(out) == 2400
+
+
+def test_precision_mismatch_with_model_exits_2(cloud, tiny_model):
+    _, path = tiny_model
+    res = runner.invoke(app, ["upsample", str(cloud), "--model", str(path), "--precision", "int8"])
+    assert res.exit_code == 2 and "is fp32; use python -m export.quantize" in res.stderr
+    res = runner.invoke(app, ["upsample", str(cloud), "--precision", "half"])
+    assert res.exit_code == 2 and "--precision must be one of fp32, int8, got 'half'" in res.stderr
+    assert not cloud.with_name("scan_x4.xyz").exists()

@@ -67,3 +67,34 @@ def test_random_unit_patches_are_normalised():
     x = random_unit_patches(3, 128, seed=0)
     assert x.shape == (3, 128, 3) and x.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(x, axis=2).max(axis=1), 1.0, atol=1e-6)
+
+
+def test_int8_copy_keeps_metadata_and_stays_close(tiny_model, tmp_path):
+    import onnx
+
+    from export.quantize import int8_path, quantize_model
+    from puup.model import Model
+
+    _, path = tiny_model
+    small = int8_path(tmp_path / "tiny.onnx")
+    assert small.name == "tiny_int8.onnx"
+    report = quantize_model(path, small)
+    assert 0 < report.max_abs_diff <= report.tolerance and report.mean_abs_diff < report.max_abs_diff
+    ops = {n.op_type for n in onnx.load(str(small)).graph.node}
+    assert "MatMulInteger" in ops and "Gemm" not in ops
+    check_default_domain(small)
+    fp32, int8 = Model(path), Model(small)
+    assert int8.info.precision == "int8" and int8.info.metadata["network"] == fp32.info.metadata["network"]
+    assert "onnx.infer" not in int8.info.metadata
+    with pytest.raises(ValueError, match="is not an fp32 puup model"):
+        quantize_model(small, tmp_path / "twice.onnx")
+    assert not (tmp_path / "twice.onnx").exists() and not list(tmp_path.glob(".*tmp*"))
+
+
+def test_int8_over_tolerance_leaves_no_file(tiny_model, tmp_path):
+    from export.quantize import quantize_model
+
+    _, path = tiny_model
+    with pytest.raises(ValueError, match="the int8 copy differs from"):
+        quantize_model(path, tmp_path / "q.onnx", tolerance=1e-9)
+    assert list(tmp_path.iterdir()) == []

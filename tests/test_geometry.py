@@ -10,6 +10,7 @@ from puup.geometry import (
 )
 
 from conftest import assert_close
+from puup import geometry as G
 
 
 def cloud(n, seed=0):
@@ -87,3 +88,70 @@ def test_normalise_round_trip_keeps_georeferenced_precision():
 def test_normalise_rejects_degenerate_patch():
     with pytest.raises(ValueError, match="all its points at one location"):
         normalise_patches(np.ones((1, 8, 3)))
+
+
+# --- project_to_surface ----------------------------------------------------------------
+
+
+def _sphere(n: int, seed: int) -> np.ndarray:
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def test_project_to_surface_matches_naive_reference():
+    points, queries = _sphere(2000, 0), _sphere(300, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (300, 1))
+    fast = G.project_to_surface(queries, points)
+    naive = G.project_to_surface_naive(queries, points)
+    np.testing.assert_allclose(fast, naive, atol=1e-7)
+
+
+def test_project_to_surface_lands_on_a_plane_exactly():
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
+    queries = np.column_stack([rng.uniform(-0.5, 0.5, (50, 2)), rng.uniform(-0.01, 0.01, 50)])
+    out = G.project_to_surface(queries, points)
+    assert np.abs(out[:, 2]).max() < 1e-12
+    np.testing.assert_allclose(out[:, :2], queries[:, :2], atol=1e-12)  # moves along the normal only
+
+
+def test_project_to_surface_pulls_noisy_points_onto_a_sphere():
+    points = _sphere(3000, 0)
+    queries = _sphere(500, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (500, 1))
+    before = np.abs(np.linalg.norm(queries, axis=1) - 1).mean()
+    after = np.abs(np.linalg.norm(G.project_to_surface(queries, points), axis=1) - 1).mean()
+    assert before > 5e-3 and after < 1e-4  # measured 9.8e-3 -> 3.6e-6
+
+
+def test_project_to_surface_clamps_the_move():
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
+    queries = np.array([[0.0, 0.0, 0.5]])
+    nearest = np.linalg.norm(points - queries[0], axis=1).min()
+    out = G.project_to_surface(queries, points, max_move=0.1)
+    assert out[0, 2] == pytest.approx(0.5 - 0.1 * nearest, abs=1e-12)
+    assert np.array_equal(G.project_to_surface(queries, points, max_move=0.0), queries)
+
+
+def test_project_to_surface_is_independent_of_chunk_and_workers():
+    points, queries = _sphere(1000, 0), _sphere(257, 1) * 1.01
+    a = G.project_to_surface(queries, points)
+    assert np.array_equal(a, G.project_to_surface(queries, points, chunk=10, workers=1))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"k": 5}, r"k must be an int in \[6, 100\] \(a quadric has 6 coefficients\), got 5"),
+        ({"k": 101}, r"k must be an int in \[6, 100\]"),
+        ({"max_move": -1.0}, "max_move must be >= 0, got -1.0"),
+        ({"chunk": 0}, "chunk must be >= 1, got 0"),
+    ],
+)
+def test_project_to_surface_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        G.project_to_surface(_sphere(10, 1), _sphere(100, 0), **kwargs)
+
+
+def test_project_to_surface_rejects_bad_shapes():
+    with pytest.raises(ValueError, match=r"queries must have shape \(N, 3\), got \(4, 2\)"):
+        G.project_to_surface(np.zeros((4, 2)), _sphere(100, 0))

@@ -65,3 +65,32 @@ def test_corrupt_model_file(tmp_path):
 def test_missing_model_file(tmp_path):
     with pytest.raises(InputError, match="does not exist; check --model"):
         Model(tmp_path / "nope.onnx")
+
+
+def test_precision_defaults_to_fp32_and_unknown_is_named(tiny_model, tmp_path):
+    _, path = tiny_model
+    assert Model(path).info.precision == "fp32"
+    no_key = rewrite_metadata(path, tmp_path / "old.onnx", lambda m: m.pop("precision"))
+    assert Model(no_key).info.precision == "fp32"  # files written before the key existed
+    bad = rewrite_metadata(path, tmp_path / "m.onnx", lambda m: m.update(precision=json.dumps("fp8")))
+    with pytest.raises(InputError, match=r"metadata key 'precision' is 'fp8', not one of fp32, int8"):
+        Model(bad)
+
+
+def test_bundled_int8_copy_loads():
+    net = Model(default_model_path("int8"))
+    assert net.info.precision == "int8" and net.rate == Model().rate
+    with pytest.raises(ValueError, match="precision must be one of fp32, int8, got 'fp16'"):
+        default_model_path("fp16")
+
+
+def test_cuda_without_the_gpu_package_is_named(tiny_model):
+    import onnxruntime as ort
+
+    _, path = tiny_model
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA")
+    with pytest.raises(InputError, match="--device cuda needs onnxruntime with CUDA"):
+        Model(path, device="cuda")
+    with pytest.raises(InputError, match="--device must be one of cpu, cuda, got 'tpu'"):
+        Model(path, device="tpu")

@@ -91,3 +91,15 @@ def test_carry_attributes_from_nearest_input_point():
     assert out["colors"].tolist() == [[255, 0, 0], [0, 0, 255], [255, 0, 0]]
     assert out["intensity"].dtype == np.float32 and out["intensity"].tolist() == [1.5, 7.0, 1.5]
     assert carry_attributes(src, {}, new) == {}
+
+
+def test_refine_pulls_outputs_onto_the_surface():
+    # the bundled (trained) model on a unit sphere: projection onto the input's quadrics
+    # must bring the new points closer to the sphere than the network alone puts them
+    model, pts = Model(), sphere(2000)
+    raw = upsample_points(pts, model, refine=False).points
+    refined = upsample_points(pts, model).points
+    off_raw = np.abs(np.linalg.norm(raw, axis=1) - 1).mean()
+    off_refined = np.abs(np.linalg.norm(refined, axis=1) - 1).mean()
+    assert refined.shape == raw.shape == (8000, 3)
+    assert off_refined < 0.5 * off_raw

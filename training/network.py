@@ -32,6 +32,16 @@ def _mlp(widths: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _pointwise(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Apply ``layer`` (Linear layers and ReLUs) to the last axis of ``x (..., C)``.
+
+    The rows are flattened to 2-D first: a Linear on a 2-D tensor exports as one ONNX
+    Gemm with its bias and ReLU fused by onnxruntime, where a 4-D one exports as MatMul,
+    Add and Relu nodes that each pass over memory (the Add alone was 10% of the run time).
+    """
+    return layer(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], -1)
+
+
 class SetAbstraction(nn.Module):
     """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool."""
 
@@ -47,7 +57,7 @@ class SetAbstraction(nn.Module):
         centroids = xyz[:, : self.num_centroids]
         idx = ball_query(xyz, centroids, self.radius, self.nsample)
         grouped = group_points(xyz, features, centroids, idx)
-        return centroids, self.mlp(grouped).amax(dim=2)
+        return centroids, _pointwise(self.mlp, grouped).amax(dim=2)
 
 
 class PUNet(nn.Module):
@@ -103,14 +113,14 @@ class PUNet(nn.Module):
             if i == 0:
                 aggregated.append(features)
             else:
-                reduced = self.reducers[i - 1](features)
+                reduced = _pointwise(self.reducers[i - 1], features)
                 aggregated.append(torch.relu(three_interpolate(xyz, level_xyz, reduced)))
         aggregated.append(xyz)
         f = torch.cat(aggregated, dim=-1)  # (B, N, 259)
-        h = torch.relu(self.expand1(f))  # (B, N, r * e1)
+        h = torch.relu(_pointwise(self.expand1, f))  # (B, N, r * e1)
         h = h.reshape(b, n, r, -1).transpose(1, 2)  # (B, r, N, e1)
         h = torch.relu(torch.matmul(h, self.expand2_weight.unsqueeze(0)) + self.expand2_bias)  # (B, r, N, e2)
-        out = self.reconstruct(h.reshape(b, r * n, -1))  # (B, r * N, 3)
+        out = _pointwise(self.reconstruct, h.reshape(b, r * n, -1))  # (B, r * N, 3)
         if self.config.residual:
             out = out + xyz.repeat(1, r, 1)
         return out

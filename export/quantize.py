@@ -1,0 +1,116 @@
+"""8-bit copies of exported models: dynamic int8 quantisation of the weight matrices.
+
+onnxruntime's ``quantize_dynamic`` turns each Gemm/MatMul with constant weights into
+``DynamicQuantizeLinear`` + ``MatMulInteger``: weights stored as int8 (per output
+channel), activations quantised per batch at run time. The distance matrices of the ball
+query and kNN have no constant operand, so they stay float32 and neighbour choice is
+unchanged. On this machine's AVX-512 VNNI cores the network runs about twice as fast;
+what that costs in quality is measured by bench/upsampling.py (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+# Metadata keys onnxruntime's quantiser adds that are not puup's (and not JSON).
+FOREIGN_METADATA_KEYS = ("onnx.infer",)
+# Largest |int8 - fp32| output difference accepted on random unit-sphere patches (patch
+# radius 1): beyond this the quantised net is not a copy of the original. Measured here
+# 0.005-0.01, a tenth of the output point spacing of a 256 -> 1024 patch (~0.06).
+INT8_TOLERANCE = 0.05
+# Patches compared between the int8 copy and the original.
+COMPARE_PATCHES = 8
+
+
+class QuantReport(NamedTuple):
+    """Output difference of the int8 copy from the fp32 original on random patches."""
+
+    max_abs_diff: float
+    mean_abs_diff: float
+    tolerance: float
+
+
+def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_TOLERANCE) -> QuantReport:
+    """Write an int8 copy of the fp32 puup model ``src`` to ``dst``.
+
+    The metadata is kept, with ``"precision": "int8"``; every node must stay in the
+    default ONNX domain, and the copy must match ``src`` within ``tolerance`` on random
+    patches. Written through a temporary file: on failure nothing is left at ``dst``.
+    """
+    import onnx
+    import onnxruntime as ort
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    from export.onnx_export import check_default_domain, random_unit_patches
+
+    src, dst = Path(src), Path(dst)
+    original = onnx.load(str(src))
+    meta = {p.key: p.value for p in original.metadata_props}
+    # onnxruntime's per-channel int8 MatMul takes 2-D weights only: the branch-batched
+    # expansion weights (r, 256, 128) stay float32 (about 5% of the multiply-adds)
+    dims = {t.name: len(t.dims) for t in original.graph.initializer}
+    keep_float = [n.name for n in original.graph.node if n.op_type in ("MatMul", "Gemm") and dims.get(n.input[1], 2) != 2]
+    if json.loads(meta.get("precision", '"fp32"')) != "fp32":
+        raise ValueError(f"{src} is not an fp32 puup model (precision {meta.get('precision')}); quantise the original")
+    fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp.onnx")
+    os.close(fd)
+    try:
+        root = logging.getLogger()
+        level = root.level
+        root.setLevel(logging.ERROR)  # its "consider pre-processing" advice is for image models' shape inference
+        try:
+            quantize_dynamic(str(src), tmp, weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=keep_float)
+        finally:
+            root.setLevel(level)
+        proto = onnx.load(tmp)
+        kept = [p for p in proto.metadata_props if p.key not in FOREIGN_METADATA_KEYS and p.key != "precision"]
+        del proto.metadata_props[:]
+        proto.metadata_props.extend(kept)
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = "precision", json.dumps("int8")
+        onnx.save(proto, tmp)
+        check_default_domain(tmp)
+        sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (src, tmp)]
+        x = random_unit_patches(COMPARE_PATCHES, json.loads(meta["patch_size"]), seed=0)
+        want, got = (s.run(None, {s.get_inputs()[0].name: x})[0] for s in sessions)
+        diff = np.abs(got - want)
+        report = QuantReport(float(diff.max()), float(diff.mean()), tolerance)
+        if not report.max_abs_diff <= tolerance:
+            raise ValueError(f"the int8 copy differs from {src} by {report.max_abs_diff:.3g} > tolerance {tolerance:g}")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, dst)
+        return report
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def int8_path(path: str | Path) -> Path:
+    """Where the int8 copy of ``path`` goes: ``model.onnx`` -> ``model_int8.onnx``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}_int8{path.suffix}")
+
+
+def main() -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m export.quantize", description="Write an int8 copy of a puup ONNX model.")
+    parser.add_argument("model", help="an fp32 model written by python -m export or puup train")
+    parser.add_argument("-o", "--output", default=None, help="where to write it [default: MODEL_int8.onnx beside it]")
+    args = parser.parse_args()
+    out = Path(args.output) if args.output else int8_path(args.model)
+    q = quantize_model(args.model, out)
+    print(f"Wrote {out} (int8 vs fp32 max |diff| {q.max_abs_diff:.2g}, mean {q.mean_abs_diff:.2g} <= {q.tolerance:g})")
+
+
+if __name__ == "__main__":
+    main()

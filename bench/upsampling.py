@@ -45,7 +45,9 @@ MESH_DIR = ROOT.parent / "shared" / "data" / "meshes" / "val"
 # Upsampling rate of every method: PU-Net's x4.
 RATE = 4
 # Methods, in table order; "input" is the reference row (N points, not 4 N).
-METHODS = ("input", "midpoint", "poisson-resample", "EAR", "puup")
+# "puup" is the product's default; "puup no-refine" drops the surface projection (what the network
+# alone gives), "puup int8" uses the bundled int8 copy (puup upsample --precision int8).
+METHODS = ("input", "midpoint", "poisson-resample", "EAR", "puup", "puup no-refine", "puup int8")
 # NUC columns of the printed table (fractions of the surface area); the JSON has all of
 # defaults.NUC_P_VALUES.
 TABLE_P_VALUES = defaults.NUC_P_VALUES
@@ -93,16 +95,19 @@ def protocol_samples(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol
 # ----------------------------------------------------------------------------- methods
 
 
-def make_methods(model, seed: int) -> dict:
+def make_methods(model, seed: int, *, int8_model=None) -> dict:
     """Method name -> ``f(points (N, 3) float64, n_out) -> (n_out, 3)``; None where the
-    method cannot run here (EAR without the ``cgal`` package)."""
+    method cannot run here (EAR without the ``cgal`` package, int8 without its model)."""
     from puup.upsample import upsample_points
 
-    def run_puup(points, n_out):
-        out = upsample_points(points, model, rate=n_out / len(points), seed=seed).points
-        if len(out) != n_out:
-            raise RuntimeError(f"puup returned {len(out)} points, expected {n_out}")
-        return np.asarray(out, dtype=np.float64)
+    def puup_with(net, refine):
+        def run(points, n_out):
+            out = upsample_points(points, net, rate=n_out / len(points), seed=seed, refine=refine).points
+            if len(out) != n_out:
+                raise RuntimeError(f"puup returned {len(out)} points, expected {n_out}")
+            return np.asarray(out, dtype=np.float64)
+
+        return run
 
     def run_ear(points, n_out):
         return baselines.ear_upsample(points, n_out, seed=seed)
@@ -112,7 +117,9 @@ def make_methods(model, seed: int) -> dict:
         "midpoint": lambda points, n_out: baselines.midpoint_upsample(points, n_out, seed=seed),
         "poisson-resample": lambda points, n_out: baselines.poisson_resample(points, n_out, seed=seed),
         "EAR": run_ear if baselines.cgal_available() else None,
-        "puup": run_puup,
+        "puup": puup_with(model, True),
+        "puup no-refine": puup_with(model, False),
+        "puup int8": puup_with(int8_model, True) if int8_model is not None else None,
     }
 
 
@@ -274,7 +281,10 @@ def markdown_section(results: dict, config: dict) -> str:
         f"{b.EAR_RADIUS_SPACINGS:g} x CGAL's average spacing ({b.EAR_SPACING_NEIGHBOURS} neighbours), asked for 4 N "
         "points and trimmed to exactly 4 N by farthest point sampling.",
         f"- **puup**: `upsample_points(points, Model('{config['model']}'), rate=4)` "
-        f"(sha256 {config['model_sha256'][:12]}; onnxruntime threads: {config['threads'] or 'default'}).",
+        f"(sha256 {config['model_sha256'][:12]}; onnxruntime threads: {config['threads'] or 'default'}): the network, "
+        "then the surface projection (`puup.geometry.project_to_surface`), as `puup upsample` runs by default.",
+        "- **puup no-refine**: the same without the projection (`refine=False`, `--no-refine`): the network alone.",
+        f"- **puup int8**: the default pipeline with the int8 copy `{config['int8_model']}` (`--precision int8`).",
         "",
         "CD and HD as PU-GCN's `evaluate.py` (each cloud in its own unit sphere; squared distances; HD is the sum "
         "of the two directed maxima), averaged over shapes; P2S is the distance of each point to the mesh, mean and "
@@ -303,6 +313,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     add("--shapes", help="comma-separated mesh names (stems) to run, e.g. ball,knight; default: all")
     add("--meshes", type=Path, default=MESH_DIR, help=f"folder of meshes (default {MESH_DIR})")
     add("--model", type=Path, help="puup model file (default: the bundled model)")
+    add("--int8-model", type=Path, help="int8 copy for the 'puup int8' row (default: MODEL_int8.onnx beside --model)")
     add("--disks", type=int, default=defaults.NUC_DISKS, help=f"NUC disks per shape (default {defaults.NUC_DISKS})")
     add("--protocols", default="A,B", help="protocols to run: A (2048 -> 8192), B (5000 -> 20000); default A,B")
     add("--methods", help=f"comma-separated subset of {','.join(METHODS)}; default: all")
@@ -340,11 +351,15 @@ def main(argv=None) -> int:
     protocols = [p for p in PROTOCOLS if p.name in _subset(args.protocols, [p.name for p in PROTOCOLS], "--protocols")]
     method_names = _subset(args.methods, METHODS, "--methods")
     model_path = args.model or default_model_path()
+    int8_path = args.int8_model or model_path.with_name(f"{model_path.stem}_int8{model_path.suffix}")
     try:
-        model = Model(model_path, threads=args.threads or None) if "puup" in method_names else None
+        model = Model(model_path, threads=args.threads or None) if any(m.startswith("puup") for m in method_names) else None
+        int8_model = Model(int8_path, threads=args.threads or None) if "puup int8" in method_names and int8_path.is_file() else None
     except InputError as exc:
         fail(str(exc))
-    methods = {k: v for k, v in make_methods(model, args.seed).items() if k in method_names}
+    methods = {k: v for k, v in make_methods(model, args.seed, int8_model=int8_model).items() if k in method_names}
+    if "puup int8" in methods and methods["puup int8"] is None:
+        log(f"puup int8: {int8_path} does not exist (python -m export.quantize MODEL); its rows are n/a")
     if "EAR" in methods and methods["EAR"] is None:
         log("EAR: the cgal package is not installed (pip install cgal); its rows are n/a")
     results = {}
@@ -357,6 +372,7 @@ def main(argv=None) -> int:
         "seed": args.seed,
         "disks": args.disks,
         "model": _shown_path(model_path),
+        "int8_model": _shown_path(int8_path),
         "model_sha256": hashlib.sha256(Path(model_path).read_bytes()).hexdigest() if Path(model_path).is_file() else "",
         "threads": args.threads,
         "cgal": _version("cgal"),

@@ -63,19 +63,18 @@ def matmul_peak_gflops(size: int = 2048) -> float:
     return 2 * size**3 / statistics.median(times) / 1e9
 
 
-def time_networks(model_path: Path, checkpoint: Path | None) -> dict:
+def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | None = None) -> dict:
+    """Median ms per patch of onnxruntime (fp32, and int8 when ``int8_path`` exists) and of
+    torch eager (with ``checkpoint``) on the same batch; the runners take turns in each
+    round, so a change in machine load hits all of them alike."""
     from export.onnx_export import random_unit_patches
     from puup.model import Model
 
     model = Model(model_path)
     x = random_unit_patches(BATCH, model.patch_size, seed=0)
-    model.run(x)
-    ort_times = []
-    for _ in range(REPEATS):
-        t = time.perf_counter()
-        model.run(x)
-        ort_times.append(time.perf_counter() - t)
-    out = {"ort_ms_per_patch": statistics.median(ort_times) / BATCH * 1e3, "macs": count_macs(model.info.metadata["network"])}
+    runners = {"ort": model.run}
+    if int8_path is not None and int8_path.is_file():
+        runners["int8"] = Model(int8_path).run
     if checkpoint is not None:
         import torch
 
@@ -83,14 +82,22 @@ def time_networks(model_path: Path, checkpoint: Path | None) -> dict:
 
         net, _ = load_checkpoint_model(checkpoint)
         xt = torch.from_numpy(x)
-        with torch.no_grad():
-            net(xt)
-            times = []
-            for _ in range(REPEATS):
-                t = time.perf_counter()
-                net(xt)
-                times.append(time.perf_counter() - t)
-        out["torch_ms_per_patch"] = statistics.median(times) / BATCH * 1e3
+
+        def run_torch(_):
+            with torch.no_grad():
+                return net(xt)
+
+        runners["torch"] = run_torch
+    times: dict[str, list[float]] = {k: [] for k in runners}
+    for f in runners.values():
+        f(x)  # warm-up
+    for _ in range(REPEATS):
+        for name, f in runners.items():
+            t = time.perf_counter()
+            f(x)
+            times[name].append(time.perf_counter() - t)
+    out = {f"{k}_ms_per_patch": statistics.median(v) / BATCH * 1e3 for k, v in times.items()}
+    out["macs"] = count_macs(model.info.metadata["network"])
     return out
 
 
@@ -121,7 +128,8 @@ def run_upsample(src: Path, extra: list[str]) -> dict:
             raise SystemExit(f"upsample failed: {se.read()}")
         summary = json.loads(so.read())
     out.unlink()
-    return {"wall_s": wall, "peak_mib": usage.ru_maxrss / 1024, "out": summary["output_points"], "n": summary["input_points"]}
+    stages = {k: sum(p[k] for p in summary["passes"]) for k in ("tiling_s", "network_s", "refine_s", "merge_s")}
+    return {"wall_s": wall, "peak_mib": usage.ru_maxrss / 1024, "out": summary["output_points"], "n": summary["input_points"], **stages}
 
 
 def main() -> None:
@@ -135,25 +143,35 @@ def main() -> None:
 
     model_path = args.model or default_model_path()
     peak = matmul_peak_gflops()
-    net = time_networks(model_path, args.checkpoint)
+    int8 = model_path.with_name(f"{model_path.stem}_int8{model_path.suffix}")
+    net = time_networks(model_path, args.checkpoint, int8)
     gflop = 2 * net["macs"] / 1e9
     ort_rate = gflop / (net["ort_ms_per_patch"] / 1e3)
     print(f"matmul peak (numpy float32 2048^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s\n")
     print("| network, batch of 8 | ms / patch | GFLOP / patch | GFLOP/s | % of matmul peak |")
     print("|---|---|---|---|---|")
     print(f"| onnxruntime | {net['ort_ms_per_patch']:.1f} | {gflop:.2f} | {ort_rate:.0f} | {100 * ort_rate / peak:.0f}% |")
+    if "int8_ms_per_patch" in net:
+        rate = gflop / (net["int8_ms_per_patch"] / 1e3)
+        print(f"| onnxruntime int8 | {net['int8_ms_per_patch']:.1f} | {gflop:.2f} | {rate:.0f} (int8 ops) | n/a |")
     if "torch_ms_per_patch" in net:
         rate = gflop / (net["torch_ms_per_patch"] / 1e3)
         print(f"| torch eager | {net['torch_ms_per_patch']:.1f} | {gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
-        print(f"\nonnxruntime / torch eager time ratio: {net['ort_ms_per_patch'] / net['torch_ms_per_patch']:.2f}\n")
-    print("| input points | passes | output points | wall s | input points/s | peak RSS MiB |")
-    print("|---|---|---|---|---|---|")
+        print(f"\nonnxruntime / torch eager time ratio: {net['ort_ms_per_patch'] / net['torch_ms_per_patch']:.2f}")
+    if "int8_ms_per_patch" in net:
+        print(f"onnxruntime int8 / fp32 time ratio: {net['int8_ms_per_patch'] / net['ort_ms_per_patch']:.2f}")
+    print()
+    print("| input points | passes | precision | output points | wall s | input points/s | peak RSS MiB | tiling s | network s | projection s | merge s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(s) for s in args.sizes.split(",")):
             src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
-            for iters in (1, 2) if n <= args.iters2_max else (1,):
-                r = run_upsample(src, ["--iters", str(iters)] + (["--model", str(args.model)] if args.model else []))
-                print(f"| {r['n']:,} | {iters} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | {r['peak_mib']:.0f} |")
+            runs = [(1, "fp32")] + ([(1, "int8")] if int8.is_file() else []) + ([(2, "fp32")] if n <= args.iters2_max else [])
+            for iters, precision in runs:
+                model = ["--model", str(int8 if precision == "int8" else model_path)]
+                r = run_upsample(src, ["--iters", str(iters), *model])
+                print(f"| {r['n']:,} | {iters} | {precision} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | {r['peak_mib']:.0f} | "
+                      f"{r['tiling_s']:.1f} | {r['network_s']:.1f} | {r['refine_s']:.1f} | {r['merge_s']:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -29,12 +29,19 @@ class PassPlan:
 
 @dataclass
 class PassStats:
+    """What one pass did; ``seconds`` is its wall time, split into the stages after it
+    (tiling and ownership, patch ordering + network + bookkeeping, projection, FPS merge)."""
+
     n_in: int
     n_out: int
     patches: int
     candidates: int
     mean_coverage: float
     seconds: float
+    tiling_s: float = 0.0
+    network_s: float = 0.0
+    refine_s: float = 0.0
+    merge_s: float = 0.0
 
 
 @dataclass
@@ -95,6 +102,7 @@ def upsample_pass(
     t0 = time.perf_counter()
     tiling = extract_patches(points, model.patch_size, start=start)
     owned = assign_owners(tiling, len(points))
+    t_tiled = time.perf_counter()
     total = len(tiling.patches)
     r = model.rate
     candidates = np.empty((r * len(points), 3), np.float64)
@@ -112,11 +120,17 @@ def upsample_pass(
         filled += len(kept)
         if on_batch is not None:
             on_batch(min(lo + batch_size, total), total)
+    t_net = time.perf_counter()
     if refine:
         candidates = project_to_surface(candidates, points)
+    t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
+    t_end = time.perf_counter()
     cov = tiling.coverage
-    stats = PassStats(len(points), n_out, total, len(candidates), float(cov.mean()), time.perf_counter() - t0)
+    stats = PassStats(
+        len(points), n_out, total, len(candidates), float(cov.mean()), t_end - t0,
+        tiling_s=t_tiled - t0, network_s=t_net - t_tiled, refine_s=t_refined - t_net, merge_s=t_end - t_refined,
+    )
     return merged, stats
 
 

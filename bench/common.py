@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import difflib
+import json
 import platform
+import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import NoReturn
 
@@ -55,3 +59,39 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+# Runs `puup` in a fresh interpreter and, at exit, writes that process's peak resident set
+# (VmHWM of /proc/self/status) to stderr. VmHWM starts afresh at exec; the rusage of a
+# forked child does not: it counts the parent's pages too, so a benchmark that has loaded
+# torch would report its own size as the command's.
+_PEAK_WRAPPER = (
+    "import atexit, sys\n"
+    "def _peak():\n"
+    "    with open('/proc/self/status') as f:\n"
+    "        sys.stderr.write('\\n' + next(l for l in f if l.startswith('VmHWM:')))\n"
+    "atexit.register(_peak)\n"
+    "from puup.cli import app\n"
+    "sys.argv[0] = 'puup'\n"
+    "app()\n"
+)
+
+
+def run_puup_json(args: list[str]) -> tuple[dict, float, float]:
+    """``puup ARGS --json`` in a fresh process: (its JSON summary, wall seconds, peak RSS MiB).
+    Exits with the command's stderr if it fails."""
+    cmd = [sys.executable, "-c", _PEAK_WRAPPER, *args, "--json"]
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        code = subprocess.run(cmd, stdout=out, stderr=err, text=True).returncode
+        wall = time.perf_counter() - t0
+        out.seek(0)
+        err.seek(0)
+        log = err.read()
+        if code != 0:
+            raise SystemExit(f"puup {' '.join(args)} failed: {log.strip()}")
+        summary = json.loads(out.read())
+    peak = [line for line in log.splitlines() if line.startswith("VmHWM:")]
+    if not peak:
+        raise SystemExit(f"puup {' '.join(args)}: no VmHWM line on stderr (not Linux?)")
+    return summary, wall, int(peak[-1].split()[1]) / 1024

@@ -9,13 +9,10 @@ and --json), so the peak RSS is that of the whole command. Prints a markdown tab
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
+
+from common import run_puup_json
 
 SCANS = Path(__file__).resolve().parents[2] / "shared" / "data" / "scans"
 # Formats `puup upsample` reads (LAS is issue 6).
@@ -24,19 +21,7 @@ READABLE = (".ply", ".pcd", ".pts", ".xyz", ".txt")
 
 def run_one(scan: Path, out_dir: Path, extra: list[str]) -> dict:
     out = out_dir / f"{scan.stem}_up{scan.suffix}"
-    cmd = [sys.executable, "-m", "puup.cli", "upsample", str(scan), "-o", str(out), "--force", "--quiet", "--json", *extra]
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as stdout, tempfile.TemporaryFile("w+") as stderr:
-        proc = subprocess.Popen(cmd, stdout=stdout, stderr=stderr, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.perf_counter() - t0
-        stdout.seek(0)
-        stderr.seek(0)
-        if proc.returncode != 0:
-            raise SystemExit(f"{scan.name}: puup upsample failed: {stderr.read().strip()}")
-        summary = json.loads(stdout.read())
-    peak_mib = usage.ru_maxrss / 1024
+    summary, wall, peak_mib = run_puup_json(["upsample", str(scan), "-o", str(out), "--force", "--quiet", *extra])
     return {"scan": scan.name, "input": summary["input_points"], "dropped": summary["dropped_nonfinite"],
             "output": summary["output_points"], "wall_s": wall, "peak_mib": peak_mib,
             "patches": sum(p["patches"] for p in summary["passes"])}

@@ -1,7 +1,7 @@
 """Inference speed: onnxruntime vs torch eager on the same patches, the FLOP rate against
 the machine's measured matmul peak, and end-to-end `puup upsample` at 100k and 1M points.
 
-    python bench/speed.py [--model PATH] [--checkpoint runs/NAME/best.pt] [--sizes 100000,1000000]
+    python bench/speed.py [--model PATH] [--checkpoint runs/NAME/best.pt] [--sizes 100000,1000000] [--sweep]
 
 The end-to-end clouds are dense uniform samples of the val meshes (scaled to 1 m), each
 run in a fresh process so its peak RSS is its own. Prints markdown.
@@ -10,16 +10,15 @@ run in a fresh process so its peak RSS is its own. Prints markdown.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from common import run_puup_json
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "val"
@@ -101,6 +100,41 @@ def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | N
     return out
 
 
+def sweep_session_settings(model_path: Path) -> list[tuple[str, float]]:
+    """Median ms per patch of onnxruntime sessions over the settings puup fixes: patches
+    per call (at all cores, ORT_ENABLE_ALL), graph optimisation level and thread count
+    (at batch 8). All sessions take turns in each round."""
+    import onnxruntime as ort
+
+    from export.onnx_export import random_unit_patches
+
+    levels = {
+        "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL, "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED, "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    }
+    configs = [(f"batch {b}", b, "all", 0) for b in (1, 4, 8, 16, 32)]
+    configs += [(f"optimisation {name}", 8, name, 0) for name in levels if name != "all"]
+    configs += [("threads 1", 8, "all", 1)]
+    sessions = {}
+    for label, batch, level, threads in configs:
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = levels[level]
+        opts.log_severity_level = 3
+        if threads:
+            opts.intra_op_num_threads = threads
+        sess = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+        x = random_unit_patches(batch, sess.get_inputs()[0].shape[1], seed=0)
+        sessions[label] = (sess, x, batch)
+        sess.run(None, {"points": x})
+    times: dict[str, list[float]] = {k: [] for k in sessions}
+    for _ in range(REPEATS):
+        for label, (sess, x, _) in sessions.items():
+            t = time.perf_counter()
+            sess.run(None, {"points": x})
+            times[label].append(time.perf_counter() - t)
+    return [(label, statistics.median(times[label]) / sessions[label][2] * 1e3) for label in sessions]
+
+
 def dense_cloud(n: int, path: Path) -> Path:
     from puup.io import read_mesh, write_points
     from puup.sampling import normalise_mesh_vertices, sample_surface_points
@@ -116,20 +150,10 @@ def dense_cloud(n: int, path: Path) -> Path:
 
 def run_upsample(src: Path, extra: list[str]) -> dict:
     out = src.with_name(src.stem + "_up.ply")
-    cmd = [sys.executable, "-m", "puup.cli", "upsample", str(src), "-o", str(out), "--force", "--quiet", "--json", *extra]
-    t = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as so, tempfile.TemporaryFile("w+") as se:
-        proc = subprocess.Popen(cmd, stdout=so, stderr=se, text=True)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t
-        so.seek(0)
-        se.seek(0)
-        if os.waitstatus_to_exitcode(status) != 0:
-            raise SystemExit(f"upsample failed: {se.read()}")
-        summary = json.loads(so.read())
+    summary, wall, peak = run_puup_json(["upsample", str(src), "-o", str(out), "--force", "--quiet", *extra])
     out.unlink()
     stages = {k: sum(p[k] for p in summary["passes"]) for k in ("tiling_s", "network_s", "refine_s", "merge_s")}
-    return {"wall_s": wall, "peak_mib": usage.ru_maxrss / 1024, "out": summary["output_points"], "n": summary["input_points"], **stages}
+    return {"wall_s": wall, "peak_mib": peak, "out": summary["output_points"], "n": summary["input_points"], **stages}
 
 
 def main() -> None:
@@ -137,6 +161,7 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--checkpoint", type=Path, default=None, help="torch checkpoint of the same model, for the eager ratio")
     parser.add_argument("--sizes", default="100000,1000000")
+    parser.add_argument("--sweep", action="store_true", help="also time batch sizes, optimisation levels and threads")
     parser.add_argument("--iters2-max", type=int, default=200_000, help="largest input also run with --iters 2 (x16)")
     args = parser.parse_args()
     from puup.model import default_model_path
@@ -161,6 +186,12 @@ def main() -> None:
     if "int8_ms_per_patch" in net:
         print(f"onnxruntime int8 / fp32 time ratio: {net['int8_ms_per_patch'] / net['ort_ms_per_patch']:.2f}")
     print()
+    if args.sweep:
+        print("| onnxruntime session (fp32) | ms / patch |")
+        print("|---|---|")
+        for label, ms in sweep_session_settings(model_path):
+            print(f"| {label} | {ms:.1f} |")
+        print()
     print("| input points | passes | precision | output points | wall s | input points/s | peak RSS MiB | tiling s | network s | projection s | merge s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:

@@ -103,3 +103,13 @@ def test_refine_pulls_outputs_onto_the_surface():
     off_refined = np.abs(np.linalg.norm(refined, axis=1) - 1).mean()
     assert refined.shape == raw.shape == (8000, 3)
     assert off_refined < 0.5 * off_raw
+
+
+def test_pass_stats_split_the_time_into_stages(tiny_model):
+    _, path = tiny_model
+    res = upsample_points(sphere(500), Model(path), rate=2.5)
+    (stats,) = res.passes
+    stages = [stats.tiling_s, stats.network_s, stats.refine_s, stats.merge_s]
+    assert all(s >= 0 for s in stages) and stats.refine_s > 0 and stats.merge_s > 0  # 2000 -> 1250 by FPS
+    assert sum(stages) == pytest.approx(stats.seconds, rel=1e-6, abs=1e-6)
+    assert stats.candidates == 2000 and stats.n_out == 1250

@@ -72,15 +72,21 @@ class KNN(NamedTuple):
     idx: np.ndarray
 
 
-def knn_points(points: np.ndarray, queries: np.ndarray, k: int, *, workers: int = 1) -> KNN:
-    """The k nearest points of each query, sorted by distance (cKDTree, exact)."""
+def knn_points(points: np.ndarray, queries: np.ndarray, k: int, *, workers: int = 1, tree=None) -> KNN:
+    """The k nearest points of each query, sorted by distance (cKDTree, exact).
+
+    tree: a ``scipy.spatial.cKDTree`` of ``points`` to reuse (building one over 1M points
+    takes ~0.3 s, so callers that query the same points repeatedly pass it).
+    """
     from scipy.spatial import cKDTree
 
     _check_points(points)
     _check_points(queries, "queries")
     if not 1 <= k <= len(points):
         raise ValueError(f"k must be in [1, {len(points)}], got {k}")
-    d, i = cKDTree(points).query(queries, k=k, workers=workers)
+    if tree is not None and tree.n != len(points):
+        raise ValueError(f"tree holds {tree.n} points but points has {len(points)}; build it from points")
+    d, i = (tree if tree is not None else cKDTree(points)).query(queries, k=k, workers=workers)
     if k == 1:
         d, i = d[:, None], i[:, None]
     return KNN(d, i.astype(np.int64))

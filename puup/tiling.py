@@ -53,16 +53,19 @@ def extract_patches(points: np.ndarray, patch_size: int, *, overlap: float = def
     if n <= patch_size:
         order = np.argsort(np.linalg.norm(points - points[start], axis=1), kind="stable")
         return Tiling(np.array([start], np.int64), np.resize(order, patch_size)[None].astype(np.int64))
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)  # one tree for the first round and every coverage round
     count = min(n, math.ceil(overlap * n / patch_size))
     seeds = sample_farthest_points(points, count, start=start)
-    patches = knn_points(points, points[seeds], patch_size, workers=-1).idx
+    patches = knn_points(points, points[seeds], patch_size, workers=-1, tree=tree).idx
     covered = np.zeros(n, bool)
     covered[patches.ravel()] = True
     all_seeds, all_patches = [seeds], [patches]
     while not covered.all():
         left = np.flatnonzero(~covered)
         extra = left[sample_farthest_points(points[left], max(1, math.ceil(len(left) / patch_size)))]
-        more = knn_points(points, points[extra], patch_size, workers=-1).idx
+        more = knn_points(points, points[extra], patch_size, workers=-1, tree=tree).idx
         covered[more.ravel()] = True
         all_seeds.append(extra)
         all_patches.append(more)

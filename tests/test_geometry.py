@@ -155,3 +155,14 @@ def test_project_to_surface_rejects(kwargs, match):
 def test_project_to_surface_rejects_bad_shapes():
     with pytest.raises(ValueError, match=r"queries must have shape \(N, 3\), got \(4, 2\)"):
         G.project_to_surface(np.zeros((4, 2)), _sphere(100, 0))
+
+
+def test_knn_points_reuses_a_tree_of_the_same_points():
+    from scipy.spatial import cKDTree
+
+    points, queries = _sphere(500, 0), _sphere(20, 1)
+    a = knn_points(points, queries, 7)
+    b = knn_points(points, queries, 7, tree=cKDTree(points), workers=-1)
+    assert np.array_equal(a.idx, b.idx) and np.array_equal(a.dists, b.dists)
+    with pytest.raises(ValueError, match="tree holds 400 points but points has 500"):
+        knn_points(points, queries, 7, tree=cKDTree(points[:400]))

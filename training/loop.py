@@ -237,7 +237,7 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     provenance_base = {
         "data": str(opts.data_dir), "data_digest": _data_digest(opts.data_dir), "patches": int(len(sampler)),
         "recipe": opts.config, "config": cfg.to_dict(), "patch_settings": json.loads(patch_settings.to_json()),
-        "seed": opts.seed, "device": opts.device, "hardware": f"{platform.machine()} {platform.processor() or ''} "
+        "seed": opts.seed, "device": opts.device, "init": str(opts.init) if opts.init else None, "hardware": f"{platform.machine()} {platform.processor() or ''} "
         f"{torch.get_num_threads()} threads".strip(), "commit": _git_commit(), "torch": torch.__version__,
     }
     (run_dir / "config.json").write_text(json.dumps({"options": {k: str(v) for k, v in vars(opts).items()}, **provenance_base}, indent=2))

@@ -23,7 +23,7 @@ from common import run_puup_json
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "val"
 # Timed repetitions per measurement (the median is reported).
-REPEATS = 5
+REPEATS = 10
 # Patches per batch in the network timing (the runtime's default batch).
 BATCH = 8
 
@@ -62,10 +62,26 @@ def matmul_peak_gflops(size: int = 2048) -> float:
     return 2 * size**3 / statistics.median(times) / 1e9
 
 
+# Seconds to sleep after a block of runs: onnxruntime's and torch's worker threads spin for a
+# while after each call, and would steal the cores from whatever runs next.
+SETTLE_S = 1.0
+
+
+def _time_block(run) -> list[float]:
+    """Seconds of REPEATS calls of ``run()`` after one warm-up call, then a pause of SETTLE_S."""
+    run()
+    times = []
+    for _ in range(REPEATS):
+        t = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t)
+    time.sleep(SETTLE_S)
+    return times
+
+
 def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | None = None) -> dict:
     """Median ms per patch of onnxruntime (fp32, and int8 when ``int8_path`` exists) and of
-    torch eager (with ``checkpoint``) on the same batch; the runners take turns in each
-    round, so a change in machine load hits all of them alike."""
+    torch eager (with ``checkpoint``) on the same batch, one block of runs each."""
     from export.onnx_export import random_unit_patches
     from puup.model import Model
 
@@ -87,14 +103,7 @@ def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | N
                 return net(xt)
 
         runners["torch"] = run_torch
-    times: dict[str, list[float]] = {k: [] for k in runners}
-    for f in runners.values():
-        f(x)  # warm-up
-    for _ in range(REPEATS):
-        for name, f in runners.items():
-            t = time.perf_counter()
-            f(x)
-            times[name].append(time.perf_counter() - t)
+    times = {name: _time_block(lambda f=f: f(x)) for name, f in runners.items()}
     out = {f"{k}_ms_per_patch": statistics.median(v) / BATCH * 1e3 for k, v in times.items()}
     out["macs"] = count_macs(model.info.metadata["network"])
     return out
@@ -103,7 +112,7 @@ def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | N
 def sweep_session_settings(model_path: Path) -> list[tuple[str, float]]:
     """Median ms per patch of onnxruntime sessions over the settings puup fixes: patches
     per call (at all cores, ORT_ENABLE_ALL), graph optimisation level and thread count
-    (at batch 8). All sessions take turns in each round."""
+    (at batch 8), one block of runs each."""
     import onnxruntime as ort
 
     from export.onnx_export import random_unit_patches
@@ -125,13 +134,7 @@ def sweep_session_settings(model_path: Path) -> list[tuple[str, float]]:
         sess = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
         x = random_unit_patches(batch, sess.get_inputs()[0].shape[1], seed=0)
         sessions[label] = (sess, x, batch)
-        sess.run(None, {"points": x})
-    times: dict[str, list[float]] = {k: [] for k in sessions}
-    for _ in range(REPEATS):
-        for label, (sess, x, _) in sessions.items():
-            t = time.perf_counter()
-            sess.run(None, {"points": x})
-            times[label].append(time.perf_counter() - t)
+    times = {label: _time_block(lambda s=sess, x=x: s.run(None, {"points": x})) for label, (sess, x, _) in sessions.items()}
     return [(label, statistics.median(times[label]) / sessions[label][2] * 1e3) for label in sessions]
 
 
@@ -195,7 +198,7 @@ def main() -> None:
     print("| input points | passes | precision | output points | wall s | input points/s | peak RSS MiB | tiling s | network s | projection s | merge s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (int(s) for s in args.sizes.split(",")):
+        for n in (int(s) for s in args.sizes.split(",") if s.strip()):
             src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
             runs = [(1, "fp32")] + ([(1, "int8")] if int8.is_file() else []) + ([(2, "fp32")] if n <= args.iters2_max else [])
             for iters, precision in runs:

@@ -4,9 +4,12 @@ Modules import from here instead of burying numbers in code.
 """
 
 # --- tiling -------------------------------------------------------------------------
-# Average number of patches covering each input point: 2 gives every point a patch in
-# which it is not at the rim, so seams get network output from an interior view.
-PATCH_OVERLAP = 2.0
+# First-round seeds per patch's worth of points: ceil(overlap * N / patch_size) FPS seeds. The coverage rounds
+# that follow add as many patches again (every point ends up in ~2.2 patches either way), so 1 costs 14 % fewer
+# patches than 2 at 1M points (8,619 against 9,988) and measured the same on meshes/val (CD x1e-3, 2048 -> 8192:
+# 0.337 against 0.338; 5000 -> 20000: 0.189 against 0.191; docs/benchmarks.md). Each point is still owned by
+# the patch it is deepest in.
+PATCH_OVERLAP = 1.0
 # Fewest finite points `puup upsample` accepts: below this a patch has no surface to
 # learn from and unit-sphere normalisation is ill-defined.
 MIN_POINTS = 16

@@ -6,6 +6,7 @@ int64. Distances are Euclidean (not squared) unless stated.
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -124,25 +125,30 @@ def denormalise_patches(points: np.ndarray, centers: np.ndarray, scales: np.ndar
 
 
 def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float) -> np.ndarray:
-    """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k)."""
+    """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k).
+
+    Weighted sums are batched matrix products of sqrt(w)-scaled rows (numpy's matmul is
+    3-4x faster here than the equivalent three-operand einsum)."""
     h = np.maximum(d[:, -1:], defaults.MIN_PATCH_RADIUS)
     w = np.exp(-2.0 * (d / h) ** 2)
     w /= w.sum(axis=1, keepdims=True)
-    centre = np.einsum("mk,mki->mi", w, nb)
-    rel = nb - centre[:, None]
-    _, vecs = np.linalg.eigh(np.einsum("mk,mki,mkj->mij", w, rel, rel))  # ascending eigenvalues
-    frame = vecs.transpose(0, 2, 1)  # rows: normal, minor tangent, major tangent
-    local = np.einsum("mki,mji->mkj", rel, frame) / h[:, :, None]  # (M, k, 3): z, y, x along frame rows, in units of h
+    sw = np.sqrt(w)[:, :, None]  # (M, k, 1)
+    centre = np.matmul(w[:, None, :], nb)[:, 0]
+    rel = (nb - centre[:, None]) / h[:, :, None]  # in units of h, so every fit below is O(1)
+    rel_w = rel * sw
+    _, vecs = np.linalg.eigh(np.matmul(rel_w.transpose(0, 2, 1), rel_w))  # ascending eigenvalues
+    local = np.matmul(rel, vecs)  # (M, k, 3): along normal, minor tangent, major tangent
     z, y, x = local[..., 0], local[..., 1], local[..., 2]
-    basis = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)  # (M, k, 6)
-    ata = np.einsum("mk,mki,mkj->mij", w, basis, basis)
+    basis = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1) * sw  # (M, k, 6), weighted rows
+    basis_t = basis.transpose(0, 2, 1)
+    ata = np.matmul(basis_t, basis)
     ata += np.eye(6) * 1e-9  # ridge: a collinear neighbourhood stays solvable (coordinates are O(1) here)
-    coef = np.linalg.solve(ata, np.einsum("mk,mki,mk->mi", w, basis, z)[..., None])[..., 0]
-    qz, qy, qx = np.einsum("mi,mji->jm", q - centre, frame) / h[:, 0]
+    coef = np.linalg.solve(ata, np.matmul(basis_t, z[..., None] * sw))[..., 0]
+    qz, qy, qx = np.matmul(((q - centre) / h)[:, None, :], vecs)[:, 0].T
     height = coef[:, 0] * qx * qx + coef[:, 1] * qx * qy + coef[:, 2] * qy * qy + coef[:, 3] * qx + coef[:, 4] * qy + coef[:, 5]
     limit = max_move * d[:, 0]
     move = np.clip((height - qz) * h[:, 0], -limit, limit)
-    return q + move[:, None] * frame[:, 0]
+    return q + move[:, None] * vecs[:, :, 0]
 
 
 def project_to_surface(
@@ -162,8 +168,9 @@ def project_to_surface(
     in that frame by weighted least squares, and the query moves along the frame's normal
     onto it, by at most ``max_move`` times its distance to the nearest point.
     queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
-    float64, N >= k, the surface samples they came from. Returns (M, 3) float64; the
-    result does not depend on ``chunk`` or ``workers``.
+    float64, N >= k, the surface samples they came from. Chunks of ``chunk`` queries run
+    on ``workers`` threads (-1: one per core). Returns (M, 3) float64; the result does not
+    depend on ``chunk`` or ``workers``.
     """
     _check_points(queries, "queries")
     _check_points(points)
@@ -177,10 +184,22 @@ def project_to_surface(
 
     tree = cKDTree(points)
     out = np.empty(queries.shape, np.float64)
-    for lo in range(0, len(queries), chunk):
+
+    def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
-        d, i = tree.query(q, k=int(k), workers=workers)
+        d, i = tree.query(q, k=int(k), workers=1)
         out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move)
+
+    starts = range(0, len(queries), chunk)
+    threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
+    if threads == 1 or len(starts) == 1:
+        for lo in starts:
+            project_chunk(lo)
+    else:  # numpy and the k-d tree release the GIL; chunks are independent, so the result is the same
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(project_chunk, starts))
     return out
 
 

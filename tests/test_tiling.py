@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -18,10 +20,13 @@ def test_every_point_in_a_patch(n, p):
     assert len(cov) == n
 
 
-def test_overlap_is_about_two():
-    t = extract_patches(cloud(20_000, 2), 256)
+@pytest.mark.parametrize("overlap", [1.0, 2.0])
+def test_every_point_lies_in_about_two_patches(overlap):
+    # the first round's overlap plus the coverage rounds: ~2 patches per point either way
+    t = extract_patches(cloud(20_000, 2), 256, overlap=overlap)
     cov = np.bincount(t.patches.ravel())
-    assert 1.9 < cov.mean() < 2.3
+    assert 1.9 < cov.mean() < 2.3 and cov.min() >= 1
+    assert len(t.patches) >= math.ceil(overlap * 20_000 / 256)
 
 
 def test_uneven_density_still_covered():

@@ -4,12 +4,12 @@ Modules import from here instead of burying numbers in code.
 """
 
 # --- tiling -------------------------------------------------------------------------
-# First-round seeds per patch's worth of points: ceil(overlap * N / patch_size) FPS seeds. The coverage rounds
-# that follow add as many patches again (every point ends up in ~2.2 patches either way), so 1 costs 14 % fewer
-# patches than 2 at 1M points (8,619 against 9,988) and measured the same on meshes/val (CD x1e-3, 2048 -> 8192:
-# 0.337 against 0.338; 5000 -> 20000: 0.189 against 0.191; docs/benchmarks.md). Each point is still owned by
-# the patch it is deepest in.
-PATCH_OVERLAP = 1.0
+# First-round seeds per patch's worth of points: ceil(overlap * N / patch_size) FPS seeds; coverage rounds follow
+# until every point is in a patch, and each point is owned by the patch it is deepest in. 1 would cost 14 % fewer
+# patches at 1M points (8,619 against 9,988; the rounds add as many again either way) with the same Chamfer on
+# meshes/val (2048 -> 8192: 0.337 against 0.338 x1e-3; 5000 -> 20000: 0.189 against 0.191), but its NUC at the
+# largest disks tied midpoint's instead of beating it (docs/benchmarks.md), so 2 stays.
+PATCH_OVERLAP = 2.0
 # Fewest finite points `puup upsample` accepts: below this a patch has no surface to
 # learn from and unit-sphere normalisation is ill-defined.
 MIN_POINTS = 16

@@ -20,8 +20,9 @@ REFINE_NEIGHBOURS = 10
 # Largest move of the projection, in units of the point's distance to its nearest input point: a fit that
 # would move a point further (across a thin part, off an edge) is clamped, so the step cannot make things worse.
 REFINE_MAX_MOVE = 1.0
-# New points projected per chunk: bounds the (chunk, k, 6) least-squares arrays to ~50 MB.
-REFINE_CHUNK = 65536
+# New points projected per chunk (one chunk per core at a time): ~40 MB of working arrays each; 65,536 cost
+# 100-200 MB more peak RSS on the scans and was no faster.
+REFINE_CHUNK = 16384
 # Patches per onnxruntime call: measured best on 2 cores (see docs/benchmarks.md).
 BATCH_SIZE = 8
 

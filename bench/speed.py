@@ -167,11 +167,11 @@ def main() -> None:
     parser.add_argument("--sweep", action="store_true", help="also time batch sizes, optimisation levels and threads")
     parser.add_argument("--iters2-max", type=int, default=200_000, help="largest input also run with --iters 2 (x16)")
     args = parser.parse_args()
-    from puup.model import default_model_path
+    from puup.model import default_model_path, int8_model_path
 
     model_path = args.model or default_model_path()
     peak = matmul_peak_gflops()
-    int8 = model_path.with_name(f"{model_path.stem}_int8{model_path.suffix}")
+    int8 = int8_model_path(model_path)
     net = time_networks(model_path, args.checkpoint, int8)
     gflop = 2 * net["macs"] / 1e9
     ort_rate = gflop / (net["ort_ms_per_patch"] / 1e3)

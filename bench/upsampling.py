@@ -341,7 +341,7 @@ def _subset(text: str | None, known, option: str) -> list:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from puup.model import Model, default_model_path
+    from puup.model import Model, default_model_path, int8_model_path
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
@@ -351,7 +351,7 @@ def main(argv=None) -> int:
     protocols = [p for p in PROTOCOLS if p.name in _subset(args.protocols, [p.name for p in PROTOCOLS], "--protocols")]
     method_names = _subset(args.methods, METHODS, "--methods")
     model_path = args.model or default_model_path()
-    int8_path = args.int8_model or model_path.with_name(f"{model_path.stem}_int8{model_path.suffix}")
+    int8_path = args.int8_model or int8_model_path(model_path)
     try:
         model = Model(model_path, threads=args.threads or None) if any(m.startswith("puup") for m in method_names) else None
         int8_model = Model(int8_path, threads=args.threads or None) if "puup int8" in method_names and int8_path.is_file() else None

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 
 from export.onnx_export import export_onnx, load_checkpoint_model
-from export.quantize import int8_path, quantize_model
+from export.quantize import describe, quantize_model
+from puup.model import int8_model_path
 
 
 def main() -> None:
@@ -18,9 +19,8 @@ def main() -> None:
     report = export_onnx(model, args.output, provenance=ckpt.get("provenance"), metrics=ckpt.get("metrics"))
     print(f"Wrote {args.output} (onnxruntime vs torch max |diff| {report.max_abs_diff:.2g} <= {report.tolerance:g})")
     if args.int8:
-        small = int8_path(args.output)
-        q = quantize_model(args.output, small)
-        print(f"Wrote {small} (int8 vs fp32 max |diff| {q.max_abs_diff:.2g}, mean {q.mean_abs_diff:.2g} <= {q.tolerance:g})")
+        small = int8_model_path(args.output)
+        print(describe(quantize_model(args.output, small), small))
 
 
 if __name__ == "__main__":

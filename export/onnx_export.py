@@ -162,10 +162,7 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
         onnx.save(proto, tmp)
         check_default_domain(tmp)
         report = check_parity(model, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the mode open() would
-        os.replace(tmp, path)
+        publish_file(tmp, path)
         return report
     finally:
         if os.path.exists(tmp):
@@ -173,6 +170,15 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
         data = Path(tmp + ".data")
         if data.exists():
             data.unlink()
+
+
+def publish_file(tmp: str | Path, path: str | Path) -> None:
+    """Rename the finished temporary file ``tmp`` over ``path``, with the mode ``open()``
+    would have given it (mkstemp makes 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
 
 
 def load_checkpoint_model(checkpoint: str | Path) -> tuple[PUNet, dict]:

@@ -48,17 +48,17 @@ def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    from export.onnx_export import check_default_domain, random_unit_patches
+    from export.onnx_export import check_default_domain, publish_file, random_unit_patches
 
     src, dst = Path(src), Path(dst)
     original = onnx.load(str(src))
     meta = {p.key: p.value for p in original.metadata_props}
+    if json.loads(meta.get("precision", '"fp32"')) != "fp32":
+        raise ValueError(f"{src} is not an fp32 puup model (precision {meta.get('precision')}); quantise the original")
     # onnxruntime's per-channel int8 MatMul takes 2-D weights only: the branch-batched
     # expansion weights (r, 256, 128) stay float32 (about 5% of the multiply-adds)
     dims = {t.name: len(t.dims) for t in original.graph.initializer}
     keep_float = [n.name for n in original.graph.node if n.op_type in ("MatMul", "Gemm") and dims.get(n.input[1], 2) != 2]
-    if json.loads(meta.get("precision", '"fp32"')) != "fp32":
-        raise ValueError(f"{src} is not an fp32 puup model (precision {meta.get('precision')}); quantise the original")
     fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".tmp.onnx")
     os.close(fd)
     try:
@@ -84,32 +84,30 @@ def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_
         report = QuantReport(float(diff.max()), float(diff.mean()), tolerance)
         if not report.max_abs_diff <= tolerance:
             raise ValueError(f"the int8 copy differs from {src} by {report.max_abs_diff:.3g} > tolerance {tolerance:g}")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, dst)
+        publish_file(tmp, dst)
         return report
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
 
 
-def int8_path(path: str | Path) -> Path:
-    """Where the int8 copy of ``path`` goes: ``model.onnx`` -> ``model_int8.onnx``."""
-    path = Path(path)
-    return path.with_name(f"{path.stem}_int8{path.suffix}")
+def describe(report: QuantReport, path: str | Path) -> str:
+    """The one-line summary both command lines print after writing an int8 copy."""
+    return (f"Wrote {path} (int8 vs fp32 max |diff| {report.max_abs_diff:.2g}, "
+            f"mean {report.mean_abs_diff:.2g} <= {report.tolerance:g})")
 
 
 def main() -> None:
+    from puup.model import int8_model_path
+
     import argparse
 
     parser = argparse.ArgumentParser(prog="python -m export.quantize", description="Write an int8 copy of a puup ONNX model.")
     parser.add_argument("model", help="an fp32 model written by python -m export or puup train")
     parser.add_argument("-o", "--output", default=None, help="where to write it [default: MODEL_int8.onnx beside it]")
     args = parser.parse_args()
-    out = Path(args.output) if args.output else int8_path(args.model)
-    q = quantize_model(args.model, out)
-    print(f"Wrote {out} (int8 vs fp32 max |diff| {q.max_abs_diff:.2g}, mean {q.mean_abs_diff:.2g} <= {q.tolerance:g})")
+    out = Path(args.output) if args.output else int8_model_path(args.model)
+    print(describe(quantize_model(args.model, out), out))
 
 
 if __name__ == "__main__":

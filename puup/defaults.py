@@ -41,8 +41,6 @@ SEED = 0
 METADATA_FORMAT_VERSION = 1
 # The model bundled in the package.
 DEFAULT_MODEL_NAME = "punet_x4.onnx"
-# Its int8 copy (export/quantize.py): about twice as fast on CPU, quality cost in docs/benchmarks.md.
-DEFAULT_INT8_MODEL_NAME = "punet_x4_int8.onnx"
 # Weight precisions a model file may declare (metadata "precision"; files without the key are fp32).
 PRECISIONS = ("fp32", "int8")
 # Devices puup upsample runs on: onnxruntime's CPU provider, or CUDA with the onnxruntime-gpu package.

@@ -36,12 +36,19 @@ class ModelInfo:
     precision: str = "fp32"
 
 
+def int8_model_path(path: str | Path) -> Path:
+    """Where the int8 copy of a model lives (export/quantize.py): ``m.onnx`` -> ``m_int8.onnx``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}_int8{path.suffix}")
+
+
 def default_model_path(precision: str = "fp32") -> Path:
-    """The model bundled with the package, or its int8 copy for ``precision="int8"``."""
+    """The model bundled with the package, or its int8 copy for ``precision="int8"``
+    (about twice as fast on CPU; quality cost in docs/benchmarks.md)."""
     if precision not in defaults.PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}")
-    name = defaults.DEFAULT_MODEL_NAME if precision == "fp32" else defaults.DEFAULT_INT8_MODEL_NAME
-    return Path(str(resources.files("puup.models").joinpath(name)))
+    path = Path(str(resources.files("puup.models").joinpath(defaults.DEFAULT_MODEL_NAME)))
+    return path if precision == "fp32" else int8_model_path(path)
 
 
 def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:

@@ -72,11 +72,11 @@ def test_random_unit_patches_are_normalised():
 def test_int8_copy_keeps_metadata_and_stays_close(tiny_model, tmp_path):
     import onnx
 
-    from export.quantize import int8_path, quantize_model
-    from puup.model import Model
+    from export.quantize import quantize_model
+    from puup.model import Model, int8_model_path
 
     _, path = tiny_model
-    small = int8_path(tmp_path / "tiny.onnx")
+    small = int8_model_path(tmp_path / "tiny.onnx")
     assert small.name == "tiny_int8.onnx"
     report = quantize_model(path, small)
     assert 0 < report.max_abs_diff <= report.tolerance and report.mean_abs_diff < report.max_abs_diff

@@ -92,8 +92,19 @@ def assign_owners(tiling: Tiling, n: int) -> np.ndarray:
 
 
 def order_patch_fps(patch: np.ndarray) -> np.ndarray:
-    """FPS order of one normalised patch (P, 3) float32, from index 0: (P,) int64."""
-    return sample_farthest_points(patch, len(patch), start=0, exact=True)
+    """FPS order of one normalised patch (P, 3) float32, from index 0: (P,) int64, a
+    permutation of the patch's rows.
+
+    Once only exact duplicates are left, every distance is 0 and fpsample repeats an
+    index it has already picked; the rows it never reached (duplicates of chosen points)
+    are appended in index order, so every prefix is still an FPS set and no row is lost.
+    """
+    idx = sample_farthest_points(patch, len(patch), start=0, exact=True)
+    _, first = np.unique(idx, return_index=True)
+    if len(first) == len(patch):
+        return idx
+    seen = idx[np.sort(first)]
+    return np.concatenate([seen, np.setdiff1d(np.arange(len(patch)), seen)])
 
 
 def merge_patches(candidates: np.ndarray, count: int, *, start: int = 0) -> np.ndarray:

@@ -120,6 +120,8 @@ def upsample_pass(
         filled += len(kept)
         if on_batch is not None:
             on_batch(min(lo + batch_size, total), total)
+    if filled != len(candidates):  # every point is owned once, so this is a bug, not bad input
+        raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
         candidates = project_to_surface(candidates, points)

@@ -94,3 +94,23 @@ def test_owner_is_the_patch_where_the_point_ranks_nearest_the_seed():
     for s, row in enumerate(t.patches[:20]):
         for k in np.flatnonzero(owned[s]):
             assert k == rank_of[row[k]]
+
+
+def test_fps_order_of_a_patch_with_duplicates_is_a_permutation():
+    # fpsample repeats an index once only duplicates are left; the order must still use every row
+    distinct = cloud(30, 5).astype(np.float32)
+    patch = np.resize(distinct, (64, 3))  # rows 30.. repeat rows 0..
+    order = order_patch_fps(patch)
+    assert np.array_equal(np.sort(order), np.arange(64))
+    assert len(np.unique(patch[order[:30]], axis=0)) == 30  # the 30 distinct points come first
+    assert fps_violation_prefix(patch[order], 30) < 1e-6
+
+
+def fps_violation_prefix(points: np.ndarray, k: int) -> float:
+    """How far the first k points fall short of farthest-point order (0 = exact)."""
+    worst = 0.0
+    d = np.linalg.norm(points - points[0], axis=1)
+    for i in range(1, k):
+        worst = max(worst, float(d[i:].max() - d[i]))
+        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+    return worst

@@ -113,3 +113,15 @@ def test_pass_stats_split_the_time_into_stages(tiny_model):
     assert all(s >= 0 for s in stages) and stats.refine_s > 0 and stats.merge_s > 0  # 2000 -> 1250 by FPS
     assert sum(stages) == pytest.approx(stats.seconds, rel=1e-6, abs=1e-6)
     assert stats.candidates == 2000 and stats.n_out == 1250
+
+
+def test_clouds_with_duplicate_points_keep_every_candidate(tiny_model):
+    # a small cloud (one padded patch) and a cloud with exact duplicates: each point's r
+    # outputs are kept, none of the candidate rows is left unwritten
+    _, path = tiny_model
+    pts = sphere(300)
+    for cloud in (sphere(30), np.concatenate([pts, pts[:100]])):
+        for _ in range(3):
+            res = upsample_points(cloud, Model(path), refine=False)
+            assert res.points.shape == (4 * len(cloud), 3) and np.isfinite(res.points).all()
+            assert np.abs(res.points).max() < 3  # outputs stay near the unit sphere, no garbage rows

@@ -520,6 +520,7 @@ def train(
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Patches per step [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
     lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate [default: the recipe's 1e-3].", rich_help_panel="Recipe", show_default=False),
     loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
+    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units [default: the recipe's, 0.06 fast, 0.03 paper].", rich_help_panel="Recipe", show_default=False),
     jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
     nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
     fps_inputs: float = typer.Option(defaults.TRAIN_FPS_INPUTS, "--fps-inputs", help="Fraction of patches whose input is an evenly spaced (farthest-point) subset.", rich_help_panel="Recipe"),
@@ -550,12 +551,14 @@ def train(
             raise InputError(f"--nonuniform ({nonuniform}) and --fps-inputs ({fps_inputs}) must be in [0, 1] and sum to at most 1")
         if init is not None and not init.is_file():
             raise InputError(f"--init {init} is not a file; give a checkpoint such as runs/NAME/best.pt")
+        if repulsion_h is not None and not repulsion_h > 0:
+            raise InputError(f"--repulsion-h must be > 0, got {repulsion_h}")
         if loss is not None and loss not in ("emd", "chamfer"):
             raise InputError(f"--loss must be emd or chamfer, got {loss!r}")
         opts = TrainOptions(
             data_dir=data, name=name, runs_dir=runs, config=config, max_minutes=max_minutes, steps=steps, resume=resume,
             seed=seed, device=device, val_dir=val, val_every=val_every, batch_size=batch_size, learning_rate=lr, loss=loss,
-            jitter=jitter, nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
+            repulsion_h=repulsion_h, jitter=jitter, nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
             export=export,
         )
         try:

@@ -119,3 +119,22 @@ def test_init_rejects_missing_file_and_other_recipe(trained_run, mesh_folders, t
 def test_train_rejects_input_fractions_over_one(mesh_folders, tmp_path):
     res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--runs", str(tmp_path), "--nonuniform", "0.6", "--fps-inputs", "0.5"])
     assert res.exit_code == 2 and "sum to at most 1" in res.stderr
+
+
+def test_repulsion_width_follows_the_recipe_and_the_option(trained_run, mesh_folders, tmp_path, monkeypatch):
+    import training.losses as losses
+    from training.config import CONFIGS
+
+    assert CONFIGS["paper"].repulsion_h == 0.03 and CONFIGS["fast"].repulsion_h == 0.06
+    run, _, _ = trained_run
+    assert json.loads((run / "config.json").read_text())["config"]["repulsion_h"] == 0.06
+    seen = []
+    real = losses.total_loss
+    monkeypatch.setattr(losses, "total_loss", lambda *a, **kw: seen.append(kw["h"]) or real(*a, **kw))
+    args = ["train", str(mesh_folders / "train"), "--runs", str(tmp_path), "--name", "h", "--steps", "1", "--batch-size", "2",
+            "--patches-per-mesh", "3", "--quiet", "--no-export", "--val-every", "0", "--repulsion-h", "0.05"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.stderr + str(res.exception)
+    assert seen == [0.05]
+    res = runner.invoke(app, [*args[:4], "--name", "h0", "--repulsion-h", "0"])
+    assert res.exit_code == 2 and "--repulsion-h must be > 0, got 0.0" in res.stderr

@@ -57,6 +57,7 @@ class TrainOptions:
     batch_size: int | None = None
     learning_rate: float | None = None
     loss: str | None = None
+    repulsion_h: float | None = None
     jitter: float = 0.0
     nonuniform: float = 0.0
     fps_inputs: float = FPS_INPUTS
@@ -72,7 +73,8 @@ class TrainOptions:
         cfg = CONFIGS[self.config]
         changes = {
             k: v
-            for k, v in (("batch_size", self.batch_size), ("learning_rate", self.learning_rate), ("loss", self.loss))
+            for k, v in (("batch_size", self.batch_size), ("learning_rate", self.learning_rate), ("loss", self.loss),
+                         ("repulsion_h", self.repulsion_h))
             if v is not None
         }
         return dataclasses.replace(cfg, **changes)
@@ -286,7 +288,7 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         inputs = torch.from_numpy(batch.inputs).to(opts.device)
         gts = torch.from_numpy(batch.gts).to(opts.device)
         pred = model(inputs)
-        loss, parts = total_loss(pred, gts, alpha=cfg.alpha, kind=cfg.loss, workers=EMD_WORKERS)
+        loss, parts = total_loss(pred, gts, alpha=cfg.alpha, h=cfg.repulsion_h, kind=cfg.loss, workers=EMD_WORKERS)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()

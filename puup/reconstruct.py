@@ -369,6 +369,20 @@ def keep_vertices(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> 
     return vertices[used], new_index[faces].astype(np.int64)
 
 
+def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices with identical coordinates and drop the faces that become degenerate
+    (two corners on one vertex), as mesh readers do (open3d's remove_duplicated_vertices +
+    remove_degenerate_triangles): Poisson's iso-surface can place two vertices on one spot.
+    Returns ``(vertices (V', 3) float64, faces (F', 3) int64)``: the first copy of each
+    vertex, in first-use order of the unique rows, faces in their original order."""
+    vertices, faces = _check_mesh_arrays(vertices, faces)
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    canonical = first[inverse.ravel()]  # each vertex -> index of its first copy
+    faces = canonical[faces]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
+    return keep_vertices(vertices, faces, np.ones(len(vertices), dtype=bool))
+
+
 def trim_low_density(
     vertices: np.ndarray, faces: np.ndarray, densities: np.ndarray, *, quantile: float = defaults.TRIM_QUANTILE
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -536,6 +550,7 @@ def reconstruct_points(
     trimmed = len(surface.vertices) - len(vertices)
     stage("removing small pieces", "clean")
     vertices, faces, removed = remove_small_pieces(vertices, faces, min_fraction=min_piece_fraction)
+    vertices, faces = merge_duplicate_vertices(vertices, faces)
     watertight = is_watertight(faces)
     marks.append(("end", time.perf_counter()))
     seconds = {key: end - start for (key, start), (_, end) in zip(marks, marks[1:])}

@@ -245,6 +245,17 @@ def test_keep_vertices_drops_faces_and_reindexes():
         rc.keep_vertices(vertices, faces, np.ones(4, bool))
 
 
+def test_merge_duplicate_vertices_drops_the_faces_that_collapse():
+    # vertex 3 is a copy of vertex 1: face (1, 3, 2) collapses, (2, 3, 4) now uses vertex 1
+    vertices = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0]])
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4]])
+    v, f = rc.merge_duplicate_vertices(vertices, faces)
+    assert_close(v, vertices[[0, 1, 2, 4]])
+    assert_close(f, np.array([[0, 1, 2], [2, 1, 3]]))
+    same_v, same_f = rc.merge_duplicate_vertices(v, f)  # nothing left to merge
+    assert_close(same_v, v) and assert_close(same_f, f)
+
+
 def test_trim_low_density_removes_the_lowest_quantile():
     vertices = np.arange(15, dtype=np.float64).reshape(5, 3)
     faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4]])

@@ -45,9 +45,10 @@ MESH_DIR = ROOT.parent / "shared" / "data" / "meshes" / "val"
 # Upsampling rate of every method: PU-Net's x4.
 RATE = 4
 # Methods, in table order; "input" is the reference row (N points, not 4 N).
-# "puup" is the product's default; "puup no-refine" drops the surface projection (what the network
-# alone gives), "puup int8" uses the bundled int8 copy (puup upsample --precision int8).
-METHODS = ("input", "midpoint", "poisson-resample", "EAR", "puup", "puup no-refine", "puup int8")
+# "puup" is the product's default; "puup no-spread" skips the spreading step (--spread 0: projection
+# and clamping only), "puup no-refine" drops every refinement (what the network alone gives),
+# "puup int8" uses the bundled int8 copy (puup upsample --precision int8).
+METHODS = ("input", "midpoint", "poisson-resample", "EAR", "puup", "puup no-spread", "puup no-refine", "puup int8")
 # NUC columns of the printed table (fractions of the surface area); the JSON has all of
 # defaults.NUC_P_VALUES.
 TABLE_P_VALUES = defaults.NUC_P_VALUES
@@ -100,9 +101,9 @@ def make_methods(model, seed: int, *, int8_model=None) -> dict:
     method cannot run here (EAR without the ``cgal`` package, int8 without its model)."""
     from puup.upsample import upsample_points
 
-    def puup_with(net, refine):
+    def puup_with(net, refine, spread=defaults.SPREAD_ITERS):
         def run(points, n_out):
-            out = upsample_points(points, net, rate=n_out / len(points), seed=seed, refine=refine).points
+            out = upsample_points(points, net, rate=n_out / len(points), seed=seed, refine=refine, spread=spread).points
             if len(out) != n_out:
                 raise RuntimeError(f"puup returned {len(out)} points, expected {n_out}")
             return np.asarray(out, dtype=np.float64)
@@ -118,6 +119,7 @@ def make_methods(model, seed: int, *, int8_model=None) -> dict:
         "poisson-resample": lambda points, n_out: baselines.poisson_resample(points, n_out, seed=seed),
         "EAR": run_ear if baselines.cgal_available() else None,
         "puup": puup_with(model, True),
+        "puup no-spread": puup_with(model, True, spread=0),
         "puup no-refine": puup_with(model, False),
         "puup int8": puup_with(int8_model, True) if int8_model is not None else None,
     }
@@ -282,8 +284,11 @@ def markdown_section(results: dict, config: dict) -> str:
         "points and trimmed to exactly 4 N by farthest point sampling.",
         f"- **puup**: `upsample_points(points, Model('{config['model']}'), rate=4)` "
         f"(sha256 {config['model_sha256'][:12]}; onnxruntime threads: {config['threads'] or 'default'}): the network, "
-        "then the surface projection (`puup.geometry.project_to_surface`), as `puup upsample` runs by default.",
-        "- **puup no-refine**: the same without the projection (`refine=False`, `--no-refine`): the network alone.",
+        f"then the refinement `puup upsample` runs by default: {defaults.SPREAD_ITERS} iterations of spreading "
+        "(`puup.geometry.spread_points`), the surface projection (`project_to_surface`) and the clamp to the input's "
+        "extent (`clamp_to_inputs`).",
+        "- **puup no-spread**: the same without the spreading (`spread=0`, `--spread 0`): projection and clamp only.",
+        "- **puup no-refine**: the network alone (`refine=False`, `--no-refine`).",
         f"- **puup int8**: the default pipeline with the int8 copy `{config['int8_model']}` (`--precision int8`).",
         "",
         "CD and HD as PU-GCN's `evaluate.py` (each cloud in its own unit sphere; squared distances; HD is the sum "

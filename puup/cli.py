@@ -121,8 +121,13 @@ def upsample(
     device: str = typer.Option("cpu", "--device", help="cpu, or cuda (needs the onnxruntime-gpu package).", rich_help_panel=MODEL_PANEL),
     seed: int = typer.Option(0, "--seed", help="Seed of the FPS start points; same seed, same output.", rich_help_panel=MODEL_PANEL),
     refine: bool = typer.Option(
-        True, "--refine/--no-refine", help="Project the network's points onto a quadric fitted to the input's nearest points "
-        "(halves their distance to the surface; docs/usage.md).", rich_help_panel=MODEL_PANEL,
+        True, "--refine/--no-refine", help="Refine the network's points: spread clumps apart, project onto a quadric fitted "
+        "to the input's nearest points, keep them inside the input's extent (docs/usage.md); --no-refine: the network alone.",
+        rich_help_panel=MODEL_PANEL,
+    ),
+    spread: int = typer.Option(
+        defaults.SPREAD_ITERS, "--spread", min=0, help="Iterations of the spreading step of --refine; 0 = project only.",
+        rich_help_panel=MODEL_PANEL,
     ),
     output: Optional[Path] = typer.Option(
         None, "--output", "-o", help="Output file; the extension picks the format \\[default: INPUT_x<rate> beside the input].",
@@ -183,7 +188,7 @@ def upsample(
 
         try:
             result = upsample_points(
-                cloud.points, net, rate=rate, iters=iters, seed=seed, refine=refine, on_pass=on_pass, on_batch=on_batch
+                cloud.points, net, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, on_pass=on_pass, on_batch=on_batch
             )
         finally:
             if progress is not None:
@@ -196,6 +201,7 @@ def upsample(
             print_json({
                 "output": str(written), "input_points": len(cloud.points), "dropped_nonfinite": cloud.n_dropped,
                 "output_points": len(result.points), "rate": total_rate, "model": str(net.path), "precision": net.info.precision, "refine": refine,
+                "spread": spread if refine else 0,
                 "device": net.device, "seconds": seconds,
                 "passes": [vars(p) for p in result.passes], "attributes": sorted(attributes),
             })

@@ -20,9 +20,33 @@ REFINE_NEIGHBOURS = 10
 # Largest move of the projection, in units of the point's distance to its nearest input point: a fit that
 # would move a point further (across a thin part, off an edge) is clamped, so the step cannot make things worse.
 REFINE_MAX_MOVE = 1.0
+# Largest weighted RMS residual of the quadric fit (units of the k-th neighbour's distance) at which the
+# projection still moves a point. Above it the neighbours are not one smooth sheet (both sides of a thin
+# wing or blade, a crease), and projecting pulled points towards the middle. Same tuning set as SPREAD_ITERS:
+# CD 0.323 with no limit, 0.312 at 0.2 (the turbine's blades 0.597 -> 0.500), 0.315 at 0.15, 0.317 at 0.25 x1e-3.
+# Residuals on a val mesh: median 0.01-0.08, 90th percentile 0.08-0.25.
+REFINE_MAX_RESIDUAL = 0.2
 # New points projected per chunk (one chunk per core at a time): ~40 MB of working arrays each; 65,536 cost
 # 100-200 MB more peak RSS on the scans and was no faster.
 REFINE_CHUNK = 16384
+# Spreading before the projection (geometry.spread_points): iterations of the spring step that pushes apart new
+# points closer than the target spacing. The network leaves clumps (on the ball mesh the 10th percentile of
+# nearest-neighbour distances is 0.3 x an even sampling's), and the holes beside them cost Chamfer distance.
+# Tuned on 11 train meshes (every 4th, 2048 -> 8192, v2 model), not on the benchmark's val meshes: CD 0.337 with no
+# spreading, 0.312 x1e-3 with 4 iterations; 6 iterations were 0.4 % better on val, for 50 % more spreading time.
+SPREAD_ITERS = 4
+# Fraction of each spring displacement applied per iteration: 0.5 and 1.0 were within 1 % in Chamfer distance.
+SPREAD_STEP = 0.7
+# Target spacing in units of 1 / sqrt(output density) (1.0746 is a hexagonal lattice's nearest-neighbour
+# distance). Same tuning set: 1.1 gave CD 0.312, 1.2 0.315, 1.3 0.318 x1e-3.
+SPREAD_SPACING = 1.1
+# Other new points each point is pushed by (only those nearer than the target spacing push).
+SPREAD_NEIGHBOURS = 6
+# Input neighbours the local input density is measured over (k / (pi r_k^2)).
+SPREAD_DENSITY_NEIGHBOURS = 10
+# Input neighbours that define the region a new point may occupy around its nearest input point
+# (geometry.clamp_to_inputs): it may not lie further out, in any direction, than one of them.
+CLAMP_NEIGHBOURS = 8
 # Patches per onnxruntime call: measured best on 2 cores (see docs/benchmarks.md).
 BATCH_SIZE = 8
 

@@ -124,7 +124,7 @@ def denormalise_patches(points: np.ndarray, centers: np.ndarray, scales: np.ndar
     return points.astype(np.float64) * scales[:, None, None] + centers[:, None]
 
 
-def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float) -> np.ndarray:
+def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float, max_residual: float) -> np.ndarray:
     """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k).
 
     Weighted sums are batched matrix products of sqrt(w)-scaled rows (numpy's matmul is
@@ -143,11 +143,14 @@ def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: 
     basis_t = basis.transpose(0, 2, 1)
     ata = np.matmul(basis_t, basis)
     ata += np.eye(6) * 1e-9  # ridge: a collinear neighbourhood stays solvable (coordinates are O(1) here)
-    coef = np.linalg.solve(ata, np.matmul(basis_t, z[..., None] * sw))[..., 0]
+    zw = z[..., None] * sw
+    coef = np.linalg.solve(ata, np.matmul(basis_t, zw))
+    residual = np.sqrt(((np.matmul(basis, coef) - zw)[..., 0] ** 2).sum(axis=1))  # weighted RMS, units of h
+    coef = coef[..., 0]
     qz, qy, qx = np.matmul(((q - centre) / h)[:, None, :], vecs)[:, 0].T
     height = coef[:, 0] * qx * qx + coef[:, 1] * qx * qy + coef[:, 2] * qy * qy + coef[:, 3] * qx + coef[:, 4] * qy + coef[:, 5]
     limit = max_move * d[:, 0]
-    move = np.clip((height - qz) * h[:, 0], -limit, limit)
+    move = np.where(residual > max_residual, 0.0, np.clip((height - qz) * h[:, 0], -limit, limit))
     return q + move[:, None] * vecs[:, :, 0]
 
 
@@ -157,6 +160,7 @@ def project_to_surface(
     *,
     k: int = defaults.REFINE_NEIGHBOURS,
     max_move: float = defaults.REFINE_MAX_MOVE,
+    max_residual: float = defaults.REFINE_MAX_RESIDUAL,
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
 ) -> np.ndarray:
@@ -166,7 +170,9 @@ def project_to_surface(
     neighbours, weighted by ``exp(-2 (d / d_k)^2)`` (d_k: distance of the k-th), give a
     weighted centroid and PCA frame; a height field ``z = f(x, y)`` of degree 2 is fitted
     in that frame by weighted least squares, and the query moves along the frame's normal
-    onto it, by at most ``max_move`` times its distance to the nearest point.
+    onto it, by at most ``max_move`` times its distance to the nearest point. A query whose
+    fit leaves a weighted RMS residual over ``max_residual`` (in units of d_k) stays where it
+    is: the neighbours are not one smooth sheet (the two sides of a thin part, a crease).
     queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
     float64, N >= k, the surface samples they came from. Chunks of ``chunk`` queries run
     on ``workers`` threads (-1: one per core). Returns (M, 3) float64; the result does not
@@ -178,6 +184,8 @@ def project_to_surface(
         raise ValueError(f"k must be an int in [6, {len(points)}] (a quadric has 6 coefficients), got {k!r}")
     if not max_move >= 0:
         raise ValueError(f"max_move must be >= 0, got {max_move!r}")
+    if not max_residual >= 0:
+        raise ValueError(f"max_residual must be >= 0, got {max_residual!r}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
     from scipy.spatial import cKDTree  # heavy import, only here
@@ -188,7 +196,7 @@ def project_to_surface(
     def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
         d, i = tree.query(q, k=int(k), workers=1)
-        out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move)
+        out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move, max_residual)
 
     starts = range(0, len(queries), chunk)
     threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
@@ -204,7 +212,8 @@ def project_to_surface(
 
 
 def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.REFINE_NEIGHBOURS,
-                             max_move: float = defaults.REFINE_MAX_MOVE) -> np.ndarray:
+                             max_move: float = defaults.REFINE_MAX_MOVE,
+                             max_residual: float = defaults.REFINE_MAX_RESIDUAL) -> np.ndarray:
     """Reference for project_to_surface: one query at a time, brute-force neighbours,
     numpy.linalg.lstsq on sqrt-weighted rows."""
     out = np.empty(queries.shape, np.float64)
@@ -212,7 +221,8 @@ def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int 
         dist = np.linalg.norm(points - q, axis=1)
         idx = np.argsort(dist, kind="stable")[:k]
         nb, d = points[idx], dist[idx]
-        w = np.exp(-2.0 * (d / max(d[-1], defaults.MIN_PATCH_RADIUS)) ** 2)
+        h = max(d[-1], defaults.MIN_PATCH_RADIUS)
+        w = np.exp(-2.0 * (d / h) ** 2)
         w /= w.sum()
         centre = w @ nb
         _, vecs = np.linalg.eigh((w[:, None] * (nb - centre)).T @ (nb - centre))
@@ -220,7 +230,144 @@ def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int 
         x, y, z = (nb - centre) @ major, (nb - centre) @ minor, (nb - centre) @ normal
         basis = np.column_stack([x * x, x * y, y * y, x, y, np.ones(k)])
         coef = np.linalg.lstsq(basis * np.sqrt(w)[:, None], z * np.sqrt(w), rcond=None)[0]
+        if np.sqrt(w @ (basis @ coef - z) ** 2) / h > max_residual:
+            out[m] = q
+            continue
         qx, qy, qz = (q - centre) @ major, (q - centre) @ minor, (q - centre) @ normal
         height = coef @ [qx * qx, qx * qy, qy * qy, qx, qy, 1.0]
         out[m] = q + np.clip(height - qz, -max_move * d[0], max_move * d[0]) * normal
+    return out
+
+
+def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int) -> np.ndarray:
+    """Target spacing (M,) float64 of `rate` x the input density around each query.
+
+    The density of the input points near query m is ``k / (pi r_k^2)`` at its nearest
+    input point (r_k: that point's distance to its k-th neighbour); the output has `rate`
+    times as many points, so the target is ``spacing / sqrt(rate * density)``.
+    """
+    r_k = tree.query(points, k=k + 1)[0][:, -1]
+    density = k / (np.pi * np.maximum(r_k, defaults.MIN_PATCH_RADIUS) ** 2)
+    nearest = tree.query(queries, k=1)[1]
+    return spacing / np.sqrt(rate * density[nearest])
+
+
+def _spring_step(queries: np.ndarray, target: np.ndarray, idx: np.ndarray, d: np.ndarray, step: float) -> np.ndarray:
+    """One spreading step: each point moves away from every listed neighbour nearer than its
+    target by half the shortfall (the neighbour moves the other half on its own turn)."""
+    diff = queries[:, None, :] - queries[idx]
+    push = np.clip(target[:, None] - d, 0.0, None) / np.maximum(d, defaults.MIN_PATCH_RADIUS)
+    return queries + step * 0.5 * (diff * push[..., None]).sum(axis=1)
+
+
+def spread_points(
+    queries: np.ndarray,
+    points: np.ndarray,
+    *,
+    rate: float,
+    iters: int = defaults.SPREAD_ITERS,
+    step: float = defaults.SPREAD_STEP,
+    spacing: float = defaults.SPREAD_SPACING,
+    k: int = defaults.SPREAD_NEIGHBOURS,
+    density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS,
+    workers: int = -1,
+) -> np.ndarray:
+    """Push apart new points that sit closer together than an even sampling would.
+
+    queries: (M, 3) float64 new points (the network's outputs), points: (N, 3) float64 the
+    input they came from, with M ~ rate * N. Each point's target spacing is
+    ``spacing / sqrt(rate * density)`` (`_local_spacing`, fixed from the start); each of
+    `iters` iterations finds every point's `k` nearest other new points and moves it away
+    from those nearer than its target, in proportion to the shortfall (`_spring_step`).
+    The moves are not constrained to the surface: project_to_surface afterwards. Returns
+    (M, 3) float64; iters 0 returns a copy.
+    """
+    _check_points(queries, "queries")
+    _check_points(points)
+    if not (rate > 0 and step > 0 and spacing > 0):
+        raise ValueError(f"rate, step and spacing must be > 0, got {rate!r}, {step!r}, {spacing!r}")
+    if iters < 0:
+        raise ValueError(f"iters must be >= 0, got {iters!r}")
+    if not 1 <= k < len(queries) or not 1 <= density_k < len(points):
+        raise ValueError(f"k must be in [1, {len(queries) - 1}] and density_k in [1, {len(points) - 1}], got {k!r}, {density_k!r}")
+    from scipy.spatial import cKDTree
+
+    out = np.array(queries, np.float64)
+    if iters == 0:
+        return out
+    target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k)
+    for _ in range(iters):
+        d, i = cKDTree(out).query(out, k=k + 1, workers=workers)
+        out = _spring_step(out, target, i[:, 1:], d[:, 1:], step)
+    return out
+
+
+def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float, iters: int = defaults.SPREAD_ITERS,
+                        step: float = defaults.SPREAD_STEP, spacing: float = defaults.SPREAD_SPACING,
+                        k: int = defaults.SPREAD_NEIGHBOURS, density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS) -> np.ndarray:
+    """Reference for spread_points: dense distance matrices, one point at a time."""
+    pts = np.asarray(points, np.float64)
+    out = np.array(queries, np.float64)
+    dp = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    r_k = np.sort(dp, axis=1)[:, density_k]
+    density = density_k / (np.pi * r_k**2)
+    nearest = np.argmin(np.linalg.norm(out[:, None] - pts[None], axis=-1), axis=1)
+    target = spacing / np.sqrt(rate * density[nearest])
+    for _ in range(iters):
+        new = out.copy()
+        for m in range(len(out)):
+            dist = np.linalg.norm(out - out[m], axis=1)
+            dist[m] = np.inf
+            for j in np.argsort(dist, kind="stable")[:k]:
+                if dist[j] < target[m]:
+                    new[m] += step * 0.5 * (target[m] - dist[j]) * (out[m] - out[j]) / dist[j]
+        out = new
+    return out
+
+
+def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS, workers: int = -1) -> np.ndarray:
+    """Keep each new point inside the region its nearest input point's neighbours span.
+
+    queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
+    nearest input p and p's `k` nearest other inputs n_j, q may lie along u = (q - p) / |q - p|
+    no further from p than ``max_j (n_j - p) . u`` (at least 0): inside a surface every
+    direction has a neighbour and nothing changes; past a tip, an open edge or a scan's rim
+    (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
+    Returns (M, 3) float64.
+    """
+    _check_points(queries, "queries")
+    _check_points(points)
+    if not 1 <= k < len(points):
+        raise ValueError(f"k must be in [1, {len(points) - 1}], got {k!r}")
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    nearest = tree.query(queries, k=1, workers=workers)[1]
+    around = tree.query(points, k=k + 1, workers=workers)[1][:, 1:]
+    base = points[nearest]
+    offset = queries - base
+    dist = np.linalg.norm(offset, axis=1)
+    u = offset / np.maximum(dist, defaults.MIN_PATCH_RADIUS)[:, None]
+    reach = np.einsum("mkc,mc->mk", points[around[nearest]] - base[:, None], u).max(axis=1)
+    limit = np.clip(reach, 0.0, None)
+    scale = np.where(dist > limit, limit / np.maximum(dist, defaults.MIN_PATCH_RADIUS), 1.0)
+    return base + offset * scale[:, None]
+
+
+def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS) -> np.ndarray:
+    """Reference for clamp_to_inputs: brute-force neighbours, one query at a time."""
+    pts = np.asarray(points, np.float64)
+    out = np.empty(queries.shape, np.float64)
+    for m, q in enumerate(np.asarray(queries, np.float64)):
+        p = int(np.argmin(np.linalg.norm(pts - q, axis=1)))
+        dist_p = np.linalg.norm(pts - pts[p], axis=1)
+        dist_p[p] = np.inf
+        around = np.argsort(dist_p, kind="stable")[:k]
+        offset = q - pts[p]
+        dist = np.linalg.norm(offset)
+        if dist == 0:
+            out[m] = q
+            continue
+        limit = max(0.0, float(((pts[around] - pts[p]) @ (offset / dist)).max()))
+        out[m] = pts[p] + offset * min(1.0, limit / dist)
     return out

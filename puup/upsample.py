@@ -11,7 +11,7 @@ import numpy as np
 
 from puup import defaults
 from puup.errors import InputError
-from puup.geometry import denormalise_patches, normalise_patches, project_to_surface
+from puup.geometry import clamp_to_inputs, denormalise_patches, normalise_patches, project_to_surface, spread_points
 from puup.model import Model
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
@@ -30,7 +30,8 @@ class PassPlan:
 @dataclass
 class PassStats:
     """What one pass did; ``seconds`` is its wall time, split into the stages after it
-    (tiling and ownership, patch ordering + network + bookkeeping, projection, FPS merge)."""
+    (tiling and ownership, patch ordering + network + bookkeeping, refinement: spreading +
+    projection + clamping, FPS merge)."""
 
     n_in: int
     n_out: int
@@ -91,12 +92,15 @@ def upsample_pass(
     batch_size: int = defaults.BATCH_SIZE,
     start: int = 0,
     refine: bool = True,
+    spread: int = defaults.SPREAD_ITERS,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, PassStats]:
     """One pass: points (N, 3) float64 -> (n_out, 3) float64.
 
-    refine: project the network's outputs onto the surface of the input points
-    (geometry.project_to_surface) before the FPS merge. on_batch(done, total) is called
+    refine: before the FPS merge, refine the network's outputs: `spread` iterations of
+    geometry.spread_points (0: none) push clumped points apart, geometry.project_to_surface
+    moves them onto the surface of the input points, and geometry.clamp_to_inputs keeps
+    them from reaching past the input's tips and rims. on_batch(done, total) is called
     after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
@@ -124,7 +128,9 @@ def upsample_pass(
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
-        candidates = project_to_surface(candidates, points)
+        if spread > 0:
+            candidates = spread_points(candidates, points, rate=r, iters=spread)
+        candidates = clamp_to_inputs(project_to_surface(candidates, points), points)
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     t_end = time.perf_counter()
@@ -162,13 +168,14 @@ def upsample_points(
     seed: int = defaults.SEED,
     batch_size: int = defaults.BATCH_SIZE,
     refine: bool = True,
+    spread: int = defaults.SPREAD_ITERS,
     on_pass: Callable[[int, int, int], None] | None = None,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> UpsampleResult:
     """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
 
     seed picks the first FPS seed of each pass, so the same input, seed and model give
-    the same output bit for bit. refine: see upsample_pass. on_pass(i, n_passes, n_patches_estimate) announces each pass.
+    the same output bit for bit. refine, spread: see upsample_pass. on_pass(i, n_passes, n_patches_estimate) announces each pass.
     Raises InputError for fewer than defaults.MIN_POINTS points.
     """
     if points.ndim != 2 or points.shape[1] != 3:
@@ -186,7 +193,7 @@ def upsample_points(
         if on_pass is not None:
             on_pass(i, len(plans), plan.n_in)
         start = int(rng.integers(len(current)))
-        current, stats = upsample_pass(current, model, plan.n_out, batch_size=batch_size, start=start, refine=refine, on_batch=on_batch)
+        current, stats = upsample_pass(current, model, plan.n_out, batch_size=batch_size, start=start, refine=refine, spread=spread, on_batch=on_batch)
         result.passes.append(stats)
     result.points = current
     return result

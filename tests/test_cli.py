@@ -241,7 +241,17 @@ def test_no_refine_and_precision_in_json_summary(cloud, tmp_path):
     assert res.exit_code == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["refine"] is False and summary["precision"] == "int8" and summary["device"] == "cpu"
+    assert summary["spread"] == 0
     assert summary["model"].endswith("punet_x4_int8.onnx") and count_points(out) == 2400
+
+
+def test_spread_option_in_json_summary_and_its_bounds(cloud, tmp_path):
+    out = tmp_path / "o.xyz"
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out), "--json", "--spread", "2"])
+    assert res.exit_code == 0, res.stderr
+    assert json.loads(res.stdout)["spread"] == 2 and count_points(out) == 2400
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "p.xyz"), "--spread", "-1"])
+    assert res.exit_code == 2 and "--spread" in res.stderr and not (tmp_path / "p.xyz").exists()
 
 
 def test_precision_mismatch_with_model_exits_2(cloud, tiny_model):

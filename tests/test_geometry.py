@@ -144,6 +144,7 @@ def test_project_to_surface_is_independent_of_chunk_and_workers():
         ({"k": 5}, r"k must be an int in \[6, 100\] \(a quadric has 6 coefficients\), got 5"),
         ({"k": 101}, r"k must be an int in \[6, 100\]"),
         ({"max_move": -1.0}, "max_move must be >= 0, got -1.0"),
+        ({"max_residual": -0.5}, "max_residual must be >= 0, got -0.5"),
         ({"chunk": 0}, "chunk must be >= 1, got 0"),
     ],
 )
@@ -166,3 +167,108 @@ def test_knn_points_reuses_a_tree_of_the_same_points():
     assert np.array_equal(a.idx, b.idx) and np.array_equal(a.dists, b.dists)
     with pytest.raises(ValueError, match="tree holds 400 points but points has 500"):
         knn_points(points, queries, 7, tree=cKDTree(points[:400]))
+
+
+def _grid_plane(n_side: int) -> np.ndarray:
+    """(n_side^2, 3) points of a unit-spaced square grid on z = 0."""
+    x, y = np.meshgrid(np.arange(n_side, dtype=np.float64), np.arange(n_side, dtype=np.float64))
+    return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+def test_spread_points_matches_naive_reference():
+    rng = np.random.default_rng(0)
+    points = _sphere(300, 0)
+    queries = np.repeat(points, 4, axis=0) + rng.normal(scale=0.02, size=(1200, 3))
+    fast = G.spread_points(queries, points, rate=4, iters=3)
+    naive = G.spread_points_naive(queries, points, rate=4, iters=3)
+    np.testing.assert_allclose(fast, naive, atol=1e-12)
+    assert np.abs(fast - queries).max() > 1e-3  # it did move points
+
+
+def test_spread_points_hand_case_pushes_a_close_pair_apart():
+    # Grid spacing 1, density_k 4: r_4 = 1 at interior points, density 4 / pi; rate 1 and
+    # spacing 1 give target sqrt(pi / 4) = 0.886. Two new points 0.2 apart, far from the
+    # others, each move by step * 0.5 * (0.886 - 0.2) away from the other.
+    points = _grid_plane(9)
+    pair = np.array([[4.4, 4.5, 0.0], [4.6, 4.5, 0.0]])
+    others = points[np.linalg.norm(points[:, :2] - [4.5, 4.5], axis=1) > 2.5] + [0.0, 0.0, 0.0]
+    queries = np.concatenate([pair, others])
+    out = G.spread_points(queries, points, rate=1, iters=1, step=1.0, spacing=1.0, k=1, density_k=4)
+    shift = 0.5 * (np.sqrt(np.pi / 4) - 0.2)
+    assert_close(out[:2], pair + [[-shift, 0, 0], [shift, 0, 0]], atol=1e-12)
+
+
+def test_spread_points_evens_out_a_clumped_plane():
+    rng = np.random.default_rng(1)
+    points = _grid_plane(30)
+    queries = np.repeat(points, 4, axis=0) + np.column_stack([rng.normal(scale=0.15, size=(3600, 2)), np.zeros(3600)])
+    inner = lambda p: p[(np.abs(p[:, :2] - 14.5) < 10).all(axis=1)]  # away from the rim
+    before = knn_points(queries, inner(queries), 2).dists[:, 1]
+    out = G.spread_points(queries, points, rate=4)
+    after = knn_points(out, inner(out), 2).dists[:, 1]
+    assert np.abs(out[:, 2]).max() == 0.0  # in-plane neighbours push in the plane
+    assert np.percentile(before, 10) < 0.15 and np.percentile(after, 10) > 0.3  # measured 0.08 -> 0.35
+    assert np.array_equal(out, G.spread_points(queries, points, rate=4, workers=1))
+    assert np.array_equal(G.spread_points(queries, points, rate=4, iters=0), queries)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"rate": 0}, "rate, step and spacing must be > 0, got 0, 0.7, 1.1"),
+        ({"rate": 4, "iters": -1}, "iters must be >= 0, got -1"),
+        ({"rate": 4, "k": 40}, r"k must be in \[1, 39\] and density_k in \[1, 99\], got 40, 10"),
+    ],
+)
+def test_spread_points_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        G.spread_points(_sphere(40, 1), _sphere(100, 0), **kwargs)
+
+
+def test_clamp_to_inputs_pulls_back_points_past_an_edge_and_keeps_inner_ones():
+    points = _grid_plane(5)  # x, y in 0..4
+    queries = np.array([
+        [2.3, 2.4, 0.0],   # inside: unchanged
+        [4.6, 2.0, 0.0],   # 0.6 past the x = 4 edge, nearest (4, 2): no neighbour further in +x
+        [4.3, 2.3, 0.0],   # past the edge diagonally: the +y neighbour (4, 3) reaches 1 * 0.707
+        [-0.2, -0.2, 0.0],  # past a corner: back to (0, 0)
+    ])
+    out = G.clamp_to_inputs(queries, points)
+    assert_close(out[0], queries[0])
+    assert_close(out[1], [4.0, 2.0, 0.0], atol=1e-12)
+    assert_close(out[2], queries[2], atol=1e-12)  # reach 0.707 > its 0.42 offset: inside the span
+    assert_close(out[3], [0.0, 0.0, 0.0], atol=1e-12)
+    assert_close(out, G.clamp_to_inputs_naive(queries, points), atol=1e-12)
+
+
+def test_clamp_to_inputs_matches_naive_reference_on_a_sphere_cap():
+    rng = np.random.default_rng(3)
+    cap = _sphere(3000, 0)
+    cap = cap[cap[:, 2] > 0.3]  # an open surface with a rim
+    queries = cap[rng.integers(len(cap), size=400)] * 1.01 + rng.normal(scale=0.05, size=(400, 3))
+    out = G.clamp_to_inputs(queries, cap)
+    assert_close(out, G.clamp_to_inputs_naive(queries, cap), atol=1e-12)
+    past = lambda p: (0.3 - p[:, 2]).max()  # furthest reach past the rim
+    assert past(queries) > 0.05 and past(out) < 0.03  # measured 0.064 -> 0.024 (input spacing ~0.065)
+
+
+def test_clamp_to_inputs_rejects_bad_k():
+    with pytest.raises(ValueError, match=r"k must be in \[1, 9\], got 10"):
+        G.clamp_to_inputs(_sphere(5, 1), _sphere(10, 0), k=10)
+
+
+def test_project_to_surface_leaves_points_between_two_sheets_alone():
+    # 10 neighbours on a unit ring, alternately on z = 0 and z = 0.6 (the two sides of a thin
+    # part): no quadric over (x, y) follows a 5-fold zig-zag, the fit's weighted RMS residual
+    # is between 0.25 and 0.28 (in units of d_10), over 0.2, and the query must stay where it is
+    angles = np.arange(10) * np.pi / 5
+    points = np.column_stack([np.cos(angles), np.sin(angles), np.where(np.arange(10) % 2, 0.6, 0.0)])
+    queries = np.array([[0.0, 0.0, 0.45]])
+    assert np.array_equal(G.project_to_surface(queries, points), queries)
+    assert np.array_equal(G.project_to_surface_naive(queries, points), queries)
+    assert np.array_equal(G.project_to_surface(queries, points, max_residual=0.25), queries)
+    moved = G.project_to_surface(queries, points, max_residual=0.28)
+    assert 0.3 < moved[0, 2] < 0.35  # measured 0.3446: towards the middle of the two sheets
+    assert_close(moved, G.project_to_surface_naive(queries, points, max_residual=0.28), atol=1e-7)
+    flat = points * [1, 1, 0]  # one sheet: fits exactly, the gate never triggers
+    assert G.project_to_surface(queries, flat)[0, 2] == pytest.approx(0.0, abs=1e-9)

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from puup.errors import InputError
 from puup.model import Model
@@ -103,6 +104,17 @@ def test_refine_pulls_outputs_onto_the_surface():
     off_refined = np.abs(np.linalg.norm(refined, axis=1) - 1).mean()
     assert refined.shape == raw.shape == (8000, 3)
     assert off_refined < 0.5 * off_raw
+
+
+def test_spreading_opens_up_the_clumps_the_network_leaves():
+    # the bundled model on a unit sphere: with the default spreading the closest pairs of new
+    # points are further apart than with projection alone, and the points stay on the sphere
+    model, pts = Model(), sphere(2000)
+    projected = upsample_points(pts, model, spread=0).points
+    spread = upsample_points(pts, model).points
+    nearest = lambda p: cKDTree(p).query(p, k=2)[0][:, 1]
+    assert np.percentile(nearest(spread), 10) > 1.3 * np.percentile(nearest(projected), 10)
+    assert np.abs(np.linalg.norm(spread, axis=1) - 1).mean() < 2e-4  # measured 4e-5
 
 
 def test_pass_stats_split_the_time_into_stages(tiny_model):

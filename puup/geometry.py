@@ -154,6 +154,22 @@ def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: 
     return q + move[:, None] * vecs[:, :, 0]
 
 
+def _run_in_chunks(work, n: int, chunk: int, workers: int) -> None:
+    """Call ``work(lo)`` for lo = 0, chunk, 2 chunk, ... < n on ``workers`` threads (-1: one
+    per core). numpy and the k-d tree release the GIL; chunks must write disjoint rows, so
+    the result does not depend on ``chunk`` or ``workers``."""
+    starts = range(0, n, chunk)
+    threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
+    if threads == 1 or len(starts) <= 1:
+        for lo in starts:
+            work(lo)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(work, starts))
+
+
 def project_to_surface(
     queries: np.ndarray,
     points: np.ndarray,
@@ -198,16 +214,7 @@ def project_to_surface(
         d, i = tree.query(q, k=int(k), workers=1)
         out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move, max_residual)
 
-    starts = range(0, len(queries), chunk)
-    threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
-    if threads == 1 or len(starts) == 1:
-        for lo in starts:
-            project_chunk(lo)
-    else:  # numpy and the k-d tree release the GIL; chunks are independent, so the result is the same
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as pool:
-            list(pool.map(project_chunk, starts))
+    _run_in_chunks(project_chunk, len(queries), chunk, workers)
     return out
 
 
@@ -252,10 +259,11 @@ def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float
     return spacing / np.sqrt(rate * density[nearest])
 
 
-def _spring_step(queries: np.ndarray, target: np.ndarray, idx: np.ndarray, d: np.ndarray, step: float) -> np.ndarray:
-    """One spreading step: each point moves away from every listed neighbour nearer than its
-    target by half the shortfall (the neighbour moves the other half on its own turn)."""
-    diff = queries[:, None, :] - queries[idx]
+def _spring_step(queries: np.ndarray, neighbours: np.ndarray, target: np.ndarray, d: np.ndarray, step: float) -> np.ndarray:
+    """One spreading step for M points: queries (M, 3), their neighbours (M, k, 3) at
+    distances d (M, k), targets (M,). Each point moves away from every neighbour nearer than
+    its target by `step` x half the shortfall (the neighbour moves the other half on its own turn)."""
+    diff = queries[:, None, :] - neighbours
     push = np.clip(target[:, None] - d, 0.0, None) / np.maximum(d, defaults.MIN_PATCH_RADIUS)
     return queries + step * 0.5 * (diff * push[..., None]).sum(axis=1)
 
@@ -270,6 +278,7 @@ def spread_points(
     spacing: float = defaults.SPREAD_SPACING,
     k: int = defaults.SPREAD_NEIGHBOURS,
     density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS,
+    chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
@@ -279,15 +288,16 @@ def spread_points(
     ``spacing / sqrt(rate * density)`` (`_local_spacing`, fixed from the start); each of
     `iters` iterations finds every point's `k` nearest other new points and moves it away
     from those nearer than its target, in proportion to the shortfall (`_spring_step`).
-    The moves are not constrained to the surface: project_to_surface afterwards. Returns
+    The moves are not constrained to the surface: project_to_surface afterwards. Chunks
+    of `chunk` points run on `workers` threads; the result depends on neither. Returns
     (M, 3) float64; iters 0 returns a copy.
     """
     _check_points(queries, "queries")
     _check_points(points)
     if not (rate > 0 and step > 0 and spacing > 0):
         raise ValueError(f"rate, step and spacing must be > 0, got {rate!r}, {step!r}, {spacing!r}")
-    if iters < 0:
-        raise ValueError(f"iters must be >= 0, got {iters!r}")
+    if iters < 0 or chunk < 1:
+        raise ValueError(f"iters must be >= 0 and chunk >= 1, got {iters!r}, {chunk!r}")
     if not 1 <= k < len(queries) or not 1 <= density_k < len(points):
         raise ValueError(f"k must be in [1, {len(queries) - 1}] and density_k in [1, {len(points) - 1}], got {k!r}, {density_k!r}")
     from scipy.spatial import cKDTree
@@ -297,8 +307,15 @@ def spread_points(
         return out
     target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k)
     for _ in range(iters):
-        d, i = cKDTree(out).query(out, k=k + 1, workers=workers)
-        out = _spring_step(out, target, i[:, 1:], d[:, 1:], step)
+        tree, new = cKDTree(out), np.empty_like(out)
+
+        def step_chunk(lo: int) -> None:
+            q = out[lo : lo + chunk]
+            d, i = tree.query(q, k=k + 1, workers=1)
+            new[lo : lo + chunk] = _spring_step(q, out[i[:, 1:]], target[lo : lo + chunk], d[:, 1:], step)
+
+        _run_in_chunks(step_chunk, len(out), chunk, workers)
+        out = new
     return out
 
 
@@ -325,7 +342,8 @@ def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float,
     return out
 
 
-def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS, workers: int = -1) -> np.ndarray:
+def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS,
+                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> np.ndarray:
     """Keep each new point inside the region its nearest input point's neighbours span.
 
     queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
@@ -333,25 +351,33 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     no further from p than ``max_j (n_j - p) . u`` (at least 0): inside a surface every
     direction has a neighbour and nothing changes; past a tip, an open edge or a scan's rim
     (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
+    Chunks of `chunk` queries run on `workers` threads; the result depends on neither.
     Returns (M, 3) float64.
     """
     _check_points(queries, "queries")
     _check_points(points)
-    if not 1 <= k < len(points):
-        raise ValueError(f"k must be in [1, {len(points) - 1}], got {k!r}")
+    if not 1 <= k < len(points) or chunk < 1:
+        raise ValueError(f"k must be in [1, {len(points) - 1}] and chunk >= 1, got {k!r}, {chunk!r}")
     from scipy.spatial import cKDTree
 
     tree = cKDTree(points)
-    nearest = tree.query(queries, k=1, workers=workers)[1]
     around = tree.query(points, k=k + 1, workers=workers)[1][:, 1:]
-    base = points[nearest]
-    offset = queries - base
-    dist = np.linalg.norm(offset, axis=1)
-    u = offset / np.maximum(dist, defaults.MIN_PATCH_RADIUS)[:, None]
-    reach = np.einsum("mkc,mc->mk", points[around[nearest]] - base[:, None], u).max(axis=1)
-    limit = np.clip(reach, 0.0, None)
-    scale = np.where(dist > limit, limit / np.maximum(dist, defaults.MIN_PATCH_RADIUS), 1.0)
-    return base + offset * scale[:, None]
+    out = np.empty(queries.shape, np.float64)
+
+    def clamp_chunk(lo: int) -> None:
+        q = np.asarray(queries[lo : lo + chunk], np.float64)
+        nearest = tree.query(q, k=1, workers=1)[1]
+        base = points[nearest]
+        offset = q - base
+        dist = np.linalg.norm(offset, axis=1)
+        u = offset / np.maximum(dist, defaults.MIN_PATCH_RADIUS)[:, None]
+        reach = np.einsum("mkc,mc->mk", points[around[nearest]] - base[:, None], u).max(axis=1)
+        limit = np.clip(reach, 0.0, None)
+        scale = np.where(dist > limit, limit / np.maximum(dist, defaults.MIN_PATCH_RADIUS), 1.0)
+        out[lo : lo + chunk] = base + offset * scale[:, None]
+
+    _run_in_chunks(clamp_chunk, len(queries), chunk, workers)
+    return out
 
 
 def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS) -> np.ndarray:

@@ -209,6 +209,7 @@ def test_spread_points_evens_out_a_clumped_plane():
     assert np.abs(out[:, 2]).max() == 0.0  # in-plane neighbours push in the plane
     assert np.percentile(before, 10) < 0.15 and np.percentile(after, 10) > 0.3  # measured 0.08 -> 0.35
     assert np.array_equal(out, G.spread_points(queries, points, rate=4, workers=1))
+    assert np.array_equal(out, G.spread_points(queries, points, rate=4, chunk=1000, workers=2))
     assert np.array_equal(G.spread_points(queries, points, rate=4, iters=0), queries)
 
 
@@ -216,7 +217,8 @@ def test_spread_points_evens_out_a_clumped_plane():
     ("kwargs", "match"),
     [
         ({"rate": 0}, "rate, step and spacing must be > 0, got 0, 0.7, 1.1"),
-        ({"rate": 4, "iters": -1}, "iters must be >= 0, got -1"),
+        ({"rate": 4, "iters": -1}, "iters must be >= 0 and chunk >= 1, got -1, 16384"),
+        ({"rate": 4, "chunk": 0}, "iters must be >= 0 and chunk >= 1, got 4, 0"),
         ({"rate": 4, "k": 40}, r"k must be in \[1, 39\] and density_k in \[1, 99\], got 40, 10"),
     ],
 )
@@ -248,12 +250,13 @@ def test_clamp_to_inputs_matches_naive_reference_on_a_sphere_cap():
     queries = cap[rng.integers(len(cap), size=400)] * 1.01 + rng.normal(scale=0.05, size=(400, 3))
     out = G.clamp_to_inputs(queries, cap)
     assert_close(out, G.clamp_to_inputs_naive(queries, cap), atol=1e-12)
+    assert np.array_equal(out, G.clamp_to_inputs(queries, cap, chunk=37, workers=2))
     past = lambda p: (0.3 - p[:, 2]).max()  # furthest reach past the rim
     assert past(queries) > 0.05 and past(out) < 0.03  # measured 0.064 -> 0.024 (input spacing ~0.065)
 
 
 def test_clamp_to_inputs_rejects_bad_k():
-    with pytest.raises(ValueError, match=r"k must be in \[1, 9\], got 10"):
+    with pytest.raises(ValueError, match=r"k must be in \[1, 9\] and chunk >= 1, got 10, 16384"):
         G.clamp_to_inputs(_sphere(5, 1), _sphere(10, 0), k=10)
 
 

@@ -23,22 +23,23 @@ REFINE_MAX_MOVE = 1.0
 # Largest weighted RMS residual of the quadric fit (units of the k-th neighbour's distance) at which the
 # projection still moves a point. Above it the neighbours are not one smooth sheet (both sides of a thin
 # wing or blade, a crease), and projecting pulled points towards the middle. Same tuning set as SPREAD_ITERS:
-# CD 0.323 with no limit, 0.312 at 0.2 (the turbine's blades 0.597 -> 0.500), 0.315 at 0.15, 0.317 at 0.25 x1e-3.
+# CD x1e-3 0.314 with no limit, 0.304 at 0.15, 0.301 at 0.2, 0.307 at 0.25.
 # Residuals on a val mesh: median 0.01-0.08, 90th percentile 0.08-0.25.
 REFINE_MAX_RESIDUAL = 0.2
 # New points projected per chunk (one chunk per core at a time): ~40 MB of working arrays each; 65,536 cost
 # 100-200 MB more peak RSS on the scans and was no faster.
 REFINE_CHUNK = 16384
-# Spreading before the projection (geometry.spread_points): iterations of the spring step that pushes apart new
+# Spreading between two projections (geometry.spread_points): iterations of the spring step that pushes apart new
 # points closer than the target spacing. The network leaves clumps (on the ball mesh the 10th percentile of
 # nearest-neighbour distances is 0.3 x an even sampling's), and the holes beside them cost Chamfer distance.
-# Tuned on 11 train meshes (every 4th, 2048 -> 8192, v2 model), not on the benchmark's val meshes: CD 0.337 with no
-# spreading, 0.312 x1e-3 with 4 iterations; 6 iterations were 0.4 % better on val, for 50 % more spreading time.
+# Tuned on 11 train meshes (every 4th, 2048 -> 8192, v2 model), not on the benchmark's val meshes: CD x1e-3 with
+# 0, 2, 3, 4, 6 iterations 0.337, 0.306, 0.303, 0.301, 0.308 (midpoint 0.313). Spreading the raw network output
+# instead of projected points gave 0.312: the springs push along the surface only once points are on it.
 SPREAD_ITERS = 4
-# Fraction of each spring displacement applied per iteration: 0.5 and 1.0 were within 1 % in Chamfer distance.
+# Fraction of each spring displacement applied per iteration. Same tuning set: 0.5, 0.7, 1.0 gave 0.305, 0.301, 0.305.
 SPREAD_STEP = 0.7
 # Target spacing in units of 1 / sqrt(output density) (1.0746 is a hexagonal lattice's nearest-neighbour
-# distance). Same tuning set: 1.1 gave CD 0.312, 1.2 0.315, 1.3 0.318 x1e-3.
+# distance). Same tuning set: 1.0, 1.1, 1.2 gave 0.306, 0.301, 0.306.
 SPREAD_SPACING = 1.1
 # Other new points each point is pushed by (only those nearer than the target spacing push).
 SPREAD_NEIGHBOURS = 6

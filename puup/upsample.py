@@ -97,10 +97,11 @@ def upsample_pass(
 ) -> tuple[np.ndarray, PassStats]:
     """One pass: points (N, 3) float64 -> (n_out, 3) float64.
 
-    refine: before the FPS merge, refine the network's outputs: `spread` iterations of
-    geometry.spread_points (0: none) push clumped points apart, geometry.project_to_surface
-    moves them onto the surface of the input points, and geometry.clamp_to_inputs keeps
-    them from reaching past the input's tips and rims. on_batch(done, total) is called
+    refine: before the FPS merge, refine the network's outputs: geometry.project_to_surface
+    moves them onto the surface of the input points, `spread` iterations of
+    geometry.spread_points (0: none) push clumped points apart, a second projection puts
+    them back on the surface, and geometry.clamp_to_inputs keeps them from reaching past
+    the input's tips and rims. on_batch(done, total) is called
     after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
@@ -128,8 +129,8 @@ def upsample_pass(
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
-        if spread > 0:
-            candidates = spread_points(candidates, points, rate=r, iters=spread)
+        if spread > 0:  # on the surface first, so that the springs push along it
+            candidates = spread_points(project_to_surface(candidates, points), points, rate=r, iters=spread)
         candidates = clamp_to_inputs(project_to_surface(candidates, points), points)
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)

@@ -526,7 +526,7 @@ def train(
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Patches per step [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
     lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate [default: the recipe's 1e-3].", rich_help_panel="Recipe", show_default=False),
     loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
-    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units [default: the recipe's, 0.06 fast, 0.03 paper].", rich_help_panel="Recipe", show_default=False),
+    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units [default: the paper's 0.03].", rich_help_panel="Recipe", show_default=False),
     jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
     nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
     fps_inputs: float = typer.Option(defaults.TRAIN_FPS_INPUTS, "--fps-inputs", help="Fraction of patches whose input is an evenly spaced (farthest-point) subset.", rich_help_panel="Recipe"),

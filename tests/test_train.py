@@ -125,9 +125,9 @@ def test_repulsion_width_follows_the_recipe_and_the_option(trained_run, mesh_fol
     import training.losses as losses
     from training.config import CONFIGS
 
-    assert CONFIGS["paper"].repulsion_h == 0.03 and CONFIGS["fast"].repulsion_h == 0.06
+    assert CONFIGS["paper"].repulsion_h == 0.03 and CONFIGS["fast"].repulsion_h == 0.03
     run, _, _ = trained_run
-    assert json.loads((run / "config.json").read_text())["config"]["repulsion_h"] == 0.06
+    assert json.loads((run / "config.json").read_text())["config"]["repulsion_h"] == 0.03
     seen = []
     real = losses.total_loss
     monkeypatch.setattr(losses, "total_loss", lambda *a, **kw: seen.append(kw["h"]) or real(*a, **kw))

@@ -78,7 +78,7 @@ class TrainConfig:
     # repulsion weight alpha
     alpha: float = 0.01
     # repulsion kernel width h (patch units): the paper's 0.03 is about the point spacing of
-    # 4096 points in a unit patch; a recipe with sparser patches scales it with the spacing
+    # 4096 points in a unit patch (--repulsion-h to scale it for sparser patches)
     repulsion_h: float = 0.03
     # weight decay beta
     weight_decay: float = 1e-5
@@ -105,12 +105,12 @@ PAPER = TrainConfig()
 # the points has twice the point spacing, so the ball radii are doubled to keep the same
 # number of neighbours per ball; outputs are offsets from the input points (residual),
 # which trains far faster than absolute coordinates on a CPU budget. The repulsion width h
-# doubles with the spacing too: at the paper's 0.03 the kernel is exp(-(0.053/0.03)^2) = 0.04
-# at the 1024-point spacing (~0.053), so the term hardly pushed neighbours apart.
+# stays the paper's 0.03 although the spacing doubles (~0.053, where the kernel is 0.04): a
+# fine-tune of the bundled model at h = 0.06 (docs/training.md) scored worse on the train and
+# val meshes, and puup upsample's spreading step evens out the clumps instead.
 FAST = TrainConfig(
     network=NetworkConfig(num_points=256, radii=(0.1, 0.2, 0.4, 0.6), residual=True),
     gt_points=1024,
-    repulsion_h=0.06,
     batch_size=28,
     epochs=120,
 )

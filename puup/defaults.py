@@ -41,6 +41,10 @@ SPREAD_STEP = 0.7
 # Target spacing in units of 1 / sqrt(output density) (1.0746 is a hexagonal lattice's nearest-neighbour
 # distance). Same tuning set: 1.0, 1.1, 1.2 gave 0.306, 0.301, 0.306.
 SPREAD_SPACING = 1.1
+# Spring iterations between rebuilds of the neighbour lists (distances are recomputed every iteration): points
+# move less than a spacing per step, so 2 gave the same CD as 1 on the tuning set and on val (0.301, 0.289) for
+# half the k-d tree builds and queries (a third of the spreading time).
+SPREAD_REFRESH = 2
 # Other new points each point is pushed by (only those nearer than the target spacing push).
 SPREAD_NEIGHBOURS = 6
 # Input neighbours the local input density is measured over (k / (pi r_k^2)).

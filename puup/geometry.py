@@ -124,6 +124,38 @@ def denormalise_patches(points: np.ndarray, centers: np.ndarray, scales: np.ndar
     return points.astype(np.float64) * scales[:, None, None] + centers[:, None]
 
 
+def _normal_frames(cov: np.ndarray) -> np.ndarray:
+    """Orthonormal frames (M, 3, 3) whose first column is the eigenvector of the smallest
+    eigenvalue of each symmetric cov (M, 3, 3) (the PCA normal), the other two any tangent
+    pair. The eigenvalue is closed-form (trigonometric solution of the cubic); the vector is
+    the largest cross product of two rows of cov - lambda I. 3-4x faster than
+    numpy.linalg.eigh here; rows where that cross product vanishes (a repeated smallest
+    eigenvalue: collinear or coincident neighbours) fall back to eigh."""
+    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    q = (a00 + a11 + a22) / 3
+    p = np.sqrt(((a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2 * (a01**2 + a02**2 + a12**2)) / 6)
+    ps = np.where(p > 0, p, 1.0)
+    b00, b11, b22, b01, b02, b12 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps, a01 / ps, a02 / ps, a12 / ps
+    half_det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)) / 2
+    lam = q + 2 * p * np.cos(np.arccos(np.clip(half_det, -1.0, 1.0)) / 3 + 2 * np.pi / 3)
+    shifted = cov - lam[:, None, None] * np.eye(3)
+    crosses = np.stack([np.cross(shifted[:, 0], shifted[:, 1]), np.cross(shifted[:, 0], shifted[:, 2]),
+                        np.cross(shifted[:, 1], shifted[:, 2])], axis=1)  # (M, 3 pairs, 3)
+    size = np.linalg.norm(crosses, axis=2)
+    best = np.argmax(size, axis=1)
+    rows = np.arange(len(cov))
+    normal = crosses[rows, best] / np.where(size[rows, best] > 0, size[rows, best], 1.0)[:, None]
+    scale = np.maximum(np.abs(cov).reshape(len(cov), -1).max(axis=1), defaults.MIN_PATCH_RADIUS)
+    weak = size[rows, best] <= 1e-6 * scale**2
+    if weak.any():
+        normal[weak] = np.linalg.eigh(cov[weak])[1][:, :, 0]
+    helper = np.eye(3)[np.argmin(np.abs(normal), axis=1)]  # the axis least along the normal
+    t1 = np.cross(normal, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return np.stack([normal, t1, np.cross(normal, t1)], axis=2)
+
+
 def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float, max_residual: float) -> np.ndarray:
     """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k).
 
@@ -136,8 +168,9 @@ def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: 
     centre = np.matmul(w[:, None, :], nb)[:, 0]
     rel = (nb - centre[:, None]) / h[:, :, None]  # in units of h, so every fit below is O(1)
     rel_w = rel * sw
-    _, vecs = np.linalg.eigh(np.matmul(rel_w.transpose(0, 2, 1), rel_w))  # ascending eigenvalues
-    local = np.matmul(rel, vecs)  # (M, k, 3): along normal, minor tangent, major tangent
+    vecs = _normal_frames(np.matmul(rel_w.transpose(0, 2, 1), rel_w))  # columns: normal, two tangents
+    local = np.matmul(rel, vecs)  # (M, k, 3): along the normal, then the tangents (the quadric basis
+    # spans the same functions in any tangent frame, so the fit does not depend on their choice)
     z, y, x = local[..., 0], local[..., 1], local[..., 2]
     basis = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1) * sw  # (M, k, 6), weighted rows
     basis_t = basis.transpose(0, 2, 1)
@@ -278,6 +311,7 @@ def spread_points(
     spacing: float = defaults.SPREAD_SPACING,
     k: int = defaults.SPREAD_NEIGHBOURS,
     density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS,
+    refresh: int = defaults.SPREAD_REFRESH,
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
 ) -> np.ndarray:
@@ -286,8 +320,9 @@ def spread_points(
     queries: (M, 3) float64 new points (the network's outputs), points: (N, 3) float64 the
     input they came from, with M ~ rate * N. Each point's target spacing is
     ``spacing / sqrt(rate * density)`` (`_local_spacing`, fixed from the start); each of
-    `iters` iterations finds every point's `k` nearest other new points and moves it away
-    from those nearer than its target, in proportion to the shortfall (`_spring_step`).
+    `iters` iterations moves every point away from those of its `k` nearest other new
+    points that are nearer than its target, in proportion to the shortfall (`_spring_step`);
+    the neighbour lists are rebuilt every `refresh` iterations (distances every iteration).
     The moves are not constrained to the surface: project_to_surface afterwards. Chunks
     of `chunk` points run on `workers` threads; the result depends on neither. Returns
     (M, 3) float64; iters 0 returns a copy.
@@ -296,8 +331,8 @@ def spread_points(
     _check_points(points)
     if not (rate > 0 and step > 0 and spacing > 0):
         raise ValueError(f"rate, step and spacing must be > 0, got {rate!r}, {step!r}, {spacing!r}")
-    if iters < 0 or chunk < 1:
-        raise ValueError(f"iters must be >= 0 and chunk >= 1, got {iters!r}, {chunk!r}")
+    if iters < 0 or chunk < 1 or refresh < 1:
+        raise ValueError(f"iters must be >= 0, chunk and refresh >= 1, got {iters!r}, {chunk!r}, {refresh!r}")
     if not 1 <= k < len(queries) or not 1 <= density_k < len(points):
         raise ValueError(f"k must be in [1, {len(queries) - 1}] and density_k in [1, {len(points) - 1}], got {k!r}, {density_k!r}")
     from scipy.spatial import cKDTree
@@ -306,13 +341,18 @@ def spread_points(
     if iters == 0:
         return out
     target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k)
-    for _ in range(iters):
-        tree, new = cKDTree(out), np.empty_like(out)
+    idx = np.empty((len(out), k), np.int64)
+    for it in range(iters):
+        new = np.empty_like(out)
+        tree = cKDTree(out) if it % refresh == 0 else None
 
         def step_chunk(lo: int) -> None:
             q = out[lo : lo + chunk]
-            d, i = tree.query(q, k=k + 1, workers=1)
-            new[lo : lo + chunk] = _spring_step(q, out[i[:, 1:]], target[lo : lo + chunk], d[:, 1:], step)
+            if tree is not None:
+                idx[lo : lo + chunk] = tree.query(q, k=k + 1, workers=1)[1][:, 1:]
+            neighbours = out[idx[lo : lo + chunk]]
+            d = np.sqrt(((q[:, None, :] - neighbours) ** 2).sum(axis=2))
+            new[lo : lo + chunk] = _spring_step(q, neighbours, target[lo : lo + chunk], d, step)
 
         _run_in_chunks(step_chunk, len(out), chunk, workers)
         out = new
@@ -321,7 +361,8 @@ def spread_points(
 
 def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float, iters: int = defaults.SPREAD_ITERS,
                         step: float = defaults.SPREAD_STEP, spacing: float = defaults.SPREAD_SPACING,
-                        k: int = defaults.SPREAD_NEIGHBOURS, density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS) -> np.ndarray:
+                        k: int = defaults.SPREAD_NEIGHBOURS, density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS,
+                        refresh: int = defaults.SPREAD_REFRESH) -> np.ndarray:
     """Reference for spread_points: dense distance matrices, one point at a time."""
     pts = np.asarray(points, np.float64)
     out = np.array(queries, np.float64)
@@ -330,12 +371,15 @@ def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float,
     density = density_k / (np.pi * r_k**2)
     nearest = np.argmin(np.linalg.norm(out[:, None] - pts[None], axis=-1), axis=1)
     target = spacing / np.sqrt(rate * density[nearest])
-    for _ in range(iters):
+    lists: list = [None] * len(out)
+    for it in range(iters):
         new = out.copy()
         for m in range(len(out)):
             dist = np.linalg.norm(out - out[m], axis=1)
             dist[m] = np.inf
-            for j in np.argsort(dist, kind="stable")[:k]:
+            if it % refresh == 0:
+                lists[m] = np.argsort(dist, kind="stable")[:k]
+            for j in lists[m]:
                 if dist[j] < target[m]:
                     new[m] += step * 0.5 * (target[m] - dist[j]) * (out[m] - out[j]) / dist[j]
         out = new

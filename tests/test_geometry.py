@@ -179,9 +179,12 @@ def test_spread_points_matches_naive_reference():
     rng = np.random.default_rng(0)
     points = _sphere(300, 0)
     queries = np.repeat(points, 4, axis=0) + rng.normal(scale=0.02, size=(1200, 3))
-    fast = G.spread_points(queries, points, rate=4, iters=3)
+    fast = G.spread_points(queries, points, rate=4, iters=3)  # lists rebuilt at iterations 0 and 2
     naive = G.spread_points_naive(queries, points, rate=4, iters=3)
     np.testing.assert_allclose(fast, naive, atol=1e-12)
+    every = G.spread_points(queries, points, rate=4, iters=3, refresh=1)
+    np.testing.assert_allclose(every, G.spread_points_naive(queries, points, rate=4, iters=3, refresh=1), atol=1e-12)
+    assert not np.array_equal(every, fast)  # the refresh interval matters, and both are checked
     assert np.abs(fast - queries).max() > 1e-3  # it did move points
 
 
@@ -217,8 +220,9 @@ def test_spread_points_evens_out_a_clumped_plane():
     ("kwargs", "match"),
     [
         ({"rate": 0}, "rate, step and spacing must be > 0, got 0, 0.7, 1.1"),
-        ({"rate": 4, "iters": -1}, "iters must be >= 0 and chunk >= 1, got -1, 16384"),
-        ({"rate": 4, "chunk": 0}, "iters must be >= 0 and chunk >= 1, got 4, 0"),
+        ({"rate": 4, "iters": -1}, "iters must be >= 0, chunk and refresh >= 1, got -1, 16384, 2"),
+        ({"rate": 4, "chunk": 0}, "iters must be >= 0, chunk and refresh >= 1, got 4, 0, 2"),
+        ({"rate": 4, "refresh": 0}, "iters must be >= 0, chunk and refresh >= 1, got 4, 16384, 0"),
         ({"rate": 4, "k": 40}, r"k must be in \[1, 39\] and density_k in \[1, 99\], got 40, 10"),
     ],
 )
@@ -275,3 +279,16 @@ def test_project_to_surface_leaves_points_between_two_sheets_alone():
     assert_close(moved, G.project_to_surface_naive(queries, points, max_residual=0.28), atol=1e-7)
     flat = points * [1, 1, 0]  # one sheet: fits exactly, the gate never triggers
     assert G.project_to_surface(queries, flat)[0, 2] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(500, 10, 3)) * rng.uniform(0.01, 1, (500, 1, 3))
+    cov = np.matmul(x.transpose(0, 2, 1), x)
+    line = np.outer(np.linspace(-1, 1, 10), [1.0, 2.0, 2.0])[None]  # collinear: repeated zero eigenvalue
+    cov = np.concatenate([cov, np.matmul(line.transpose(0, 2, 1), line), np.zeros((1, 3, 3))])
+    frames = G._normal_frames(cov)
+    assert_close(np.matmul(frames.transpose(0, 2, 1), frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
+    _, vecs = np.linalg.eigh(cov[:500])
+    assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
+    assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line

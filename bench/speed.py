@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from common import run_puup_json
+from puup.defaults import SPREAD_ITERS
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "val"
@@ -195,16 +196,18 @@ def main() -> None:
         for label, ms in sweep_session_settings(model_path):
             print(f"| {label} | {ms:.1f} |")
         print()
-    print("| input points | passes | precision | output points | wall s | input points/s | peak RSS MiB | tiling s | network s | projection s | merge s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| input points | passes | precision | spread | output points | wall s | input points/s | peak RSS MiB | tiling s | network s | refinement s | merge s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(s) for s in args.sizes.split(",") if s.strip()):
             src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
-            runs = [(1, "fp32")] + ([(1, "int8")] if int8.is_file() else []) + ([(2, "fp32")] if n <= args.iters2_max else [])
-            for iters, precision in runs:
+            # (passes, precision, spreading iterations); the fastest setting last: int8 without spreading
+            runs = [(1, "fp32", SPREAD_ITERS)] + ([(2, "fp32", SPREAD_ITERS)] if n <= args.iters2_max else [])
+            runs += [(1, "int8", SPREAD_ITERS), (1, "int8", 0)] if int8.is_file() else []
+            for iters, precision, spread in runs:
                 model = ["--model", str(int8 if precision == "int8" else model_path)]
-                r = run_upsample(src, ["--iters", str(iters), *model])
-                print(f"| {r['n']:,} | {iters} | {precision} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | {r['peak_mib']:.0f} | "
+                r = run_upsample(src, ["--iters", str(iters), "--spread", str(spread), *model])
+                print(f"| {r['n']:,} | {iters} | {precision} | {spread} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | {r['peak_mib']:.0f} | "
                       f"{r['tiling_s']:.1f} | {r['network_s']:.1f} | {r['refine_s']:.1f} | {r['merge_s']:.1f} |", flush=True)
 
 

@@ -341,7 +341,7 @@ def spread_points(
     if iters == 0:
         return out
     target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k)
-    idx = np.empty((len(out), k), np.int64)
+    idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
         new = np.empty_like(out)
         tree = cKDTree(out) if it % refresh == 0 else None

@@ -279,16 +279,16 @@ def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int 
     return out
 
 
-def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int) -> np.ndarray:
+def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int, workers: int = -1) -> np.ndarray:
     """Target spacing (M,) float64 of `rate` x the input density around each query.
 
     The density of the input points near query m is ``k / (pi r_k^2)`` at its nearest
     input point (r_k: that point's distance to its k-th neighbour); the output has `rate`
     times as many points, so the target is ``spacing / sqrt(rate * density)``.
     """
-    r_k = tree.query(points, k=k + 1)[0][:, -1]
+    r_k = tree.query(points, k=k + 1, workers=workers)[0][:, -1]
     density = k / (np.pi * np.maximum(r_k, defaults.MIN_PATCH_RADIUS) ** 2)
-    nearest = tree.query(queries, k=1)[1]
+    nearest = tree.query(queries, k=1, workers=workers)[1]
     return spacing / np.sqrt(rate * density[nearest])
 
 
@@ -317,7 +317,7 @@ def spread_points(
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
 
-    queries: (M, 3) float64 new points (the network's outputs), points: (N, 3) float64 the
+    queries: (M, 3) float64 new points (the network's outputs, projected), points: (N, 3) float64 the
     input they came from, with M ~ rate * N. Each point's target spacing is
     ``spacing / sqrt(rate * density)`` (`_local_spacing`, fixed from the start); each of
     `iters` iterations moves every point away from those of its `k` nearest other new
@@ -340,7 +340,7 @@ def spread_points(
     out = np.array(queries, np.float64)
     if iters == 0:
         return out
-    target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k)
+    target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k, workers=workers)
     idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
         new = np.empty_like(out)

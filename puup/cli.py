@@ -528,6 +528,9 @@ def train(
     loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
     repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units [default: the paper's 0.03].", rich_help_panel="Recipe", show_default=False),
     jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
+    noise: float = typer.Option(0.0, "--noise", help="Noise augmentation: largest per-patch Gaussian sigma on inputs (patch radius 1); each noisy patch draws its sigma in [0, NOISE].", rich_help_panel="Recipe"),
+    noise_fraction: float = typer.Option(0.5, "--noise-fraction", help="Fraction of patches that get the noise augmentation.", rich_help_panel="Recipe"),
+    val_noise: str = typer.Option("", "--val-noise", help="Also validate on inputs with these noise levels (comma-separated, x bounding-box diagonal), e.g. 0.01.", rich_help_panel="Run"),
     nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
     fps_inputs: float = typer.Option(defaults.TRAIN_FPS_INPUTS, "--fps-inputs", help="Fraction of patches whose input is an evenly spaced (farthest-point) subset.", rich_help_panel="Recipe"),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from the weights of this checkpoint (.pt of the same recipe), e.g. to fine-tune.", rich_help_panel="Run", show_default=False),
@@ -556,7 +559,7 @@ def train(
         if not (0 <= nonuniform <= 1 and 0 <= fps_inputs <= 1 and nonuniform + fps_inputs <= 1):
             raise InputError(f"--nonuniform ({nonuniform}) and --fps-inputs ({fps_inputs}) must be in [0, 1] and sum to at most 1")
         if init is not None and not init.is_file():
-            raise InputError(f"--init {init} is not a file; give a checkpoint such as runs/NAME/best.pt")
+            raise InputError(f"--init {init} is not a file; give a checkpoint such as runs/NAME/best.pt or a model .onnx")
         if repulsion_h is not None and not repulsion_h > 0:
             raise InputError(f"--repulsion-h must be > 0, got {repulsion_h}")
         if loss is not None and loss not in ("emd", "chamfer"):
@@ -564,7 +567,8 @@ def train(
         opts = TrainOptions(
             data_dir=data, name=name, runs_dir=runs, config=config, max_minutes=max_minutes, steps=steps, resume=resume,
             seed=seed, device=device, val_dir=val, val_every=val_every, batch_size=batch_size, learning_rate=lr, loss=loss,
-            repulsion_h=repulsion_h, jitter=jitter, nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
+            repulsion_h=repulsion_h, jitter=jitter, noise_max=noise, noise_fraction=noise_fraction,
+            val_noise=tuple(float(v) for v in val_noise.split(",") if v.strip()), nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
             export=export,
         )
         try:

@@ -138,3 +138,31 @@ def test_repulsion_width_follows_the_recipe_and_the_option(trained_run, mesh_fol
     assert seen == [0.05]
     res = runner.invoke(app, [*args[:4], "--name", "h0", "--repulsion-h", "0"])
     assert res.exit_code == 2 and "--repulsion-h must be > 0, got 0.0" in res.stderr
+
+
+def test_init_from_a_model_file_loads_its_weights_without_pickle():
+    import torch
+
+    from puup.model import Model, default_model_path
+    from training.config import FAST
+    from training.loop import load_init_checkpoint
+    from training.network import PUNet
+
+    ckpt = load_init_checkpoint(default_model_path(), FAST)
+    net = PUNet(FAST.network)
+    net.load_state_dict(ckpt["model"])
+    net.eval()
+    x = np.random.default_rng(0).normal(size=(2, 256, 3)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=2).max(axis=1)[:, None, None]
+    with torch.no_grad():
+        ours = net(torch.from_numpy(x)).numpy()
+    assert np.abs(ours - Model().run(x)).max() < 1e-5
+
+
+def test_init_from_a_model_of_another_recipe_is_refused():
+    from puup.model import default_model_path
+    from training.config import PAPER
+    from training.loop import load_init_checkpoint
+
+    with pytest.raises(ValueError, match="different network than this recipe"):
+        load_init_checkpoint(default_model_path(), PAPER)

@@ -567,3 +567,21 @@ def test_patch_sampler_rejects_batch_size(patches):
 def test_sampler_settings_rejects(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SamplerSettings(**kwargs)
+
+
+def test_noise_augmentation_moves_a_fraction_of_inputs_by_a_bounded_sigma(patches):
+    clean = PatchSampler(patches).sample_batch(np.random.default_rng(0), 8)
+    # noise_fraction 0: the extra draws come last, so subsets and poses are those of the clean batch
+    none = PatchSampler(patches, SamplerSettings(noise_max=0.05, noise_fraction=0.0)).sample_batch(np.random.default_rng(0), 8)
+    assert np.array_equal(none.inputs, clean.inputs) and np.array_equal(none.gts, clean.gts)
+    noisy = PatchSampler(patches, SamplerSettings(noise_max=0.05, noise_fraction=1.0)).sample_batch(np.random.default_rng(0), 8)
+    offsets = [nearest_distance(i, g).mean() for i, g in zip(noisy.inputs, noisy.gts)]
+    assert max(offsets) > 0.01  # sigma drawn in [0, 0.05]: most patches move visibly
+    assert max(offsets) < 0.05 * math.sqrt(3) * 1.5  # and none by more than the largest sigma allows
+
+
+def test_noise_settings_are_checked():
+    with pytest.raises(ValueError, match="noise_max must be >= 0 and noise_fraction in"):
+        SamplerSettings(noise_max=-0.1)
+    with pytest.raises(ValueError, match="noise_fraction in \\[0, 1\\], got 0.0, 1.5"):
+        SamplerSettings(noise_fraction=1.5)

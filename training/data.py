@@ -92,6 +92,11 @@ SHIFT_MAX = 0.1
 JITTER_SIGMA = 0.0
 # Jitter is clipped at this many sigmas so no input point flies off the surface.
 JITTER_CLIP_SIGMAS = 3.0
+# Largest per-patch noise sigma (gt-patch units) of the noise augmentation; 0 = off. Each noisy patch draws its
+# sigma uniformly in [0, NOISE_MAX], so one model sees clean and noisy inputs at every level in between.
+NOISE_MAX = 0.0
+# Fraction of patches per batch that get the noise augmentation (the others stay clean).
+NOISE_FRACTION = 0.5
 # Fraction of patches per batch whose input subset is drawn non-uniformly (0 = the paper's uniform subsets).
 NONUNIFORM_FRACTION = 0.0
 # Fraction of patches per batch whose input is a farthest-point (Poisson-disk-like) subset of the gt from a random
@@ -702,6 +707,8 @@ class SamplerSettings:
     shift_max: float = SHIFT_MAX
     jitter_sigma: float = JITTER_SIGMA
     jitter_clip_sigmas: float = JITTER_CLIP_SIGMAS
+    noise_max: float = NOISE_MAX
+    noise_fraction: float = NOISE_FRACTION
     nonuniform_fraction: float = NONUNIFORM_FRACTION
     fps_fraction: float = FPS_INPUT_FRACTION
     bump_sigma_range: tuple[float, float] = BUMP_SIGMA_RANGE
@@ -717,6 +724,10 @@ class SamplerSettings:
             raise ValueError(
                 "shift_max and jitter_sigma must be >= 0 and jitter_clip_sigmas > 0, got "
                 f"{self.shift_max!r}, {self.jitter_sigma!r}, {self.jitter_clip_sigmas!r}"
+            )
+        if self.noise_max < 0 or not 0 <= self.noise_fraction <= 1:
+            raise ValueError(
+                f"noise_max must be >= 0 and noise_fraction in [0, 1], got {self.noise_max!r}, {self.noise_fraction!r}"
             )
         if not 0 <= self.nonuniform_fraction <= 1:
             raise ValueError(f"nonuniform_fraction must be in [0, 1], got {self.nonuniform_fraction!r}")
@@ -769,7 +780,8 @@ class PatchSampler:
         patches, the farthest-point subset from a random start for an ``fps_fraction``),
         FPS-ordered from its first point; then one random rotation (uniform on
         SO(3)), scale and shift applied to input and gt alike; Gaussian jitter on the input
-        only; finally joint normalisation by the input's centroid and radius.
+        only, and per-patch noise of a random sigma in [0, noise_max] on a noise_fraction of the
+        patches; finally joint normalisation by the input's centroid and radius.
         """
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
@@ -798,6 +810,10 @@ class PatchSampler:
         if s.jitter_sigma > 0:
             clip = s.jitter_clip_sigmas * s.jitter_sigma
             inputs = inputs + np.clip(rng.normal(0, s.jitter_sigma, inputs.shape), -clip, clip)
+        if s.noise_max > 0:
+            sigma = rng.uniform(0, s.noise_max, size=(batch_size, 1, 1)) * (rng.random((batch_size, 1, 1)) < s.noise_fraction)
+            unit = np.clip(rng.normal(0, 1, inputs.shape), -s.jitter_clip_sigmas, s.jitter_clip_sigmas)
+            inputs = inputs + sigma * unit
         pair = normalize_patch_pair(inputs, gts)
         return Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))
 

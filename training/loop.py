@@ -59,6 +59,9 @@ class TrainOptions:
     loss: str | None = None
     repulsion_h: float | None = None
     jitter: float = 0.0
+    noise_max: float = 0.0
+    noise_fraction: float = 0.5
+    val_noise: tuple[float, ...] = ()
     nonuniform: float = 0.0
     fps_inputs: float = FPS_INPUTS
     init: Path | None = None
@@ -102,8 +105,14 @@ class TorchRunner:
             return self.net(torch.from_numpy(patches).to(self.device)).cpu().numpy()
 
 
-def make_validation_set(val_dir: Path, *, n_input: int = VAL_INPUT_POINTS, rate: int = 4, seed: int = VAL_SEED) -> list[dict]:
-    """Per val mesh: normalised mesh, Poisson-disk input (n_input) and gt (rate * n_input)."""
+def make_validation_set(val_dir: Path, *, n_input: int = VAL_INPUT_POINTS, rate: int = 4, seed: int = VAL_SEED,
+                        noise: tuple[float, ...] = ()) -> list[dict]:
+    """Per val mesh: normalised mesh, Poisson-disk input (n_input) and gt (rate * n_input).
+
+    For each level p in ``noise`` a second item of the mesh has the same input plus Gaussian
+    noise of sigma p x the bounding-box diagonal (the noise protocol of bench/upsampling.py);
+    its gt stays clean.
+    """
     from puup.io import MESH_SUFFIXES, read_mesh
     from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
 
@@ -117,6 +126,10 @@ def make_validation_set(val_dir: Path, *, n_input: int = VAL_INPUT_POINTS, rate:
             "input": sample_poisson_disk(v, mesh.faces, n_input, rng=rng),
             "gt": sample_poisson_disk(v, mesh.faces, rate * n_input, rng=rng),
         })
+        diagonal = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+        for p in noise:
+            noisy = items[-1]["input"] + np.random.default_rng([seed, i, 1]).normal(0, p * diagonal, items[-1]["input"].shape)
+            items.append({**items[-1], "name": f"{path.stem}@{p:g}", "input": noisy})
     return items
 
 
@@ -150,9 +163,36 @@ def _data_digest(data_dir: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def load_onnx_weights(path: Path, cfg: TrainConfig) -> dict:
+    """A checkpoint-like dict ``{"model": state_dict, "config", "step"}`` from an exported
+    puup model file: its initializers carry the torch parameter names. Reads tensors only
+    (no pickle), so an untrusted file cannot run code."""
+    import onnx
+    from onnx import numpy_helper
+
+    from puup.model import Model
+
+    try:
+        info = Model(path, threads=1).info
+        graph = onnx.load(str(path)).graph
+    except Exception as exc:
+        raise ValueError(f"--init {path} is not a puup model file ({exc})") from None
+    if info.metadata.get("network") != json.loads(json.dumps(cfg.network.to_dict())):
+        raise ValueError(f"--init {path} has a different network than this recipe; use a model of the same --config")
+    from training.network import PUNet
+
+    names = set(PUNet(cfg.network).state_dict())
+    weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer if t.name in names}
+    if set(weights) != names:
+        raise ValueError(f"--init {path} lacks weights {sorted(names - set(weights))[:3]}")
+    return {"model": weights, "config": cfg.to_dict(), "step": (info.metadata.get("training") or {}).get("steps")}
+
+
 def load_init_checkpoint(path: Path, cfg: TrainConfig, *, device: str = "cpu") -> dict:
-    """The checkpoint at ``path`` (a ``.pt`` written by train), checked to hold a network
-    of ``cfg``'s shape; raises ValueError naming what differs."""
+    """The checkpoint at ``path`` (a ``.pt`` written by train, or an exported ``.onnx``
+    model), checked to hold a network of ``cfg``'s shape; raises ValueError naming what differs."""
+    if Path(path).suffix.lower() == ".onnx":
+        return load_onnx_weights(Path(path), cfg)
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
     except Exception as exc:  # torch raises several types for non-checkpoints
@@ -207,7 +247,8 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     sampler = PatchSampler(
         patch_set.patches,
         SamplerSettings(
-            rate=net_cfg.rate, jitter_sigma=opts.jitter, nonuniform_fraction=opts.nonuniform, fps_fraction=opts.fps_inputs
+            rate=net_cfg.rate, jitter_sigma=opts.jitter, noise_max=opts.noise_max, noise_fraction=opts.noise_fraction,
+            nonuniform_fraction=opts.nonuniform, fps_fraction=opts.fps_inputs
         ),
     )
     if net_cfg.num_points != sampler.n_in:
@@ -234,7 +275,7 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     total_steps = opts.steps if opts.steps is not None else (None if opts.max_minutes else cfg.epochs * steps_per_epoch)
     budget_s = opts.max_minutes * 60 if opts.max_minutes else None
 
-    val_items = make_validation_set(opts.val_dir, rate=net_cfg.rate) if opts.val_dir else []
+    val_items = make_validation_set(opts.val_dir, rate=net_cfg.rate, noise=tuple(opts.val_noise)) if opts.val_dir else []
 
     provenance_base = {
         "data": str(opts.data_dir), "data_digest": _data_digest(opts.data_dir), "patches": int(len(sampler)),

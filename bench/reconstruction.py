@@ -3,7 +3,7 @@
 For each val mesh (centred on its bounding box, farthest vertex at distance 1): 2048
 Poisson-disk surface points, optionally with Gaussian noise of 0.5 % or 1 % of the bounding-box
 diagonal (PU-Net's noise levels), are meshed by `puup reconstruct`'s pipeline
-(`puup.reconstruct.reconstruct_points`, default options) three ways: from the 2048 points
+(`puup.meshing.reconstruct_points`, default options) three ways: from the 2048 points
 themselves, from puup's x4 output and from its x16 output (`--iters 2`). Each mesh is
 compared with the true one on dense uniform surface samples:
 
@@ -42,7 +42,7 @@ from common import cpu_name as _cpu_name, list_meshes, select_shapes
 from puup import defaults, metrics
 from puup.errors import InputError
 from puup.io import Mesh, read_mesh
-from puup.reconstruct import reconstruct_points
+from puup.meshing import reconstruct_points
 from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -239,7 +239,7 @@ def write_png(path: Path, panels: list[np.ndarray], gap_px: int = 6) -> None:
 
 def run_shape(index: int, path: Path, model, *, noise_levels, seed: int, orient_k: int, log, keep_for_picture: bool) -> dict:
     """Every (noise level, source) of one shape: counts, seconds and scores."""
-    from puup.upsample import upsample_points
+    from puup.pipeline import upsample_points
 
     m = read_mesh(path)
     true = Mesh(normalise_mesh_vertices(m.vertices), m.faces)

@@ -99,7 +99,7 @@ def protocol_samples(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol
 def make_methods(model, seed: int, *, int8_model=None) -> dict:
     """Method name -> ``f(points (N, 3) float64, n_out) -> (n_out, 3)``; None where the
     method cannot run here (EAR without the ``cgal`` package, int8 without its model)."""
-    from puup.upsample import upsample_points
+    from puup.pipeline import upsample_points
 
     def puup_with(net, refine, spread=defaults.SPREAD_ITERS):
         def run(points, n_out):

@@ -1,7 +1,9 @@
-"""The `puup` command line: parses options and delegates; no work is done here.
+"""The `puup` command line: each command parses its options, makes one call into the
+Python API (puup.api) and prints; no work is done here.
 
 stdout carries results only (written paths, or JSON with --json); logs and progress go to
-stderr. Bad values or files exit 2 with ``Error: ...``; runtime failures exit 1.
+stderr. Bad values or files exit 2 with ``Error: ...``; runtime failures exit 1. Every
+message is printed as plain text (file contents, paths and hints may hold ``[...]``).
 """
 
 from __future__ import annotations
@@ -15,9 +17,49 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from puup import defaults
 from puup.errors import InputError
+
+try:  # typer >= 0.16 carries its own copy of click; its exceptions are the ones raised
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover - older typer on the real click
+    from click import exceptions as click_errors
+
+# Flags of the library's parameters where the flag is not simply --name-with-dashes.
+FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks"}
+
+
+def flag_of(param: str) -> str:
+    """The command-line spelling of a library parameter: ``trim_quantile`` -> ``--trim-quantile``."""
+    return FLAG_OF_PARAM.get(param, "--" + param.replace("_", "-"))
+
+
+class _OneLineErrors(typer.core.TyperGroup):
+    """Usage errors (a value that does not parse, a number out of range, an unknown
+    option) as one ``Error:`` line and exit 2, instead of click's usage box."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except click_errors.NoArgsIsHelpError as exc:  # `puup upsample` alone: its help, as typer shows it
+            typer.rich_utils.rich_format_help(obj=exc.ctx.command, ctx=exc.ctx, markup_mode="rich")
+            sys.exit(2)
+        except click_errors.UsageError as exc:
+            where = exc.ctx.command_path if exc.ctx is not None else "puup"
+            err_console.print(f"[red]Error:[/red] {escape(exc.format_message())} (see {escape(where)} --help)", soft_wrap=True)
+            sys.exit(2)
+        except click_errors.ClickException as exc:
+            err_console.print(f"[red]Error:[/red] {escape(exc.format_message())}", soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except click_errors.Abort:
+            err_console.print("Aborted.")
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
 
 app = typer.Typer(
     name="puup",
@@ -25,6 +67,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=_OneLineErrors,
 )
 
 err_console = Console(stderr=True, highlight=False)
@@ -36,7 +79,7 @@ def handle_errors(verbose: bool = False):
     try:
         yield
     except InputError as exc:
-        err_console.print(f"[red]Error:[/red] {exc}", soft_wrap=True)
+        err_console.print(f"[red]Error:[/red] {escape(exc.render(flag_of))}", soft_wrap=True)
         raise typer.Exit(2)
     except (typer.Exit, typer.Abort, KeyboardInterrupt):
         raise
@@ -44,7 +87,7 @@ def handle_errors(verbose: bool = False):
         if verbose:
             traceback.print_exc(file=sys.stderr)
         msg = str(exc) or type(exc).__name__
-        err_console.print(f"[red]Failed:[/red] {msg}", soft_wrap=True)
+        err_console.print(f"[red]Failed:[/red] {escape(msg)}", soft_wrap=True)
         raise typer.Exit(1)
 
 
@@ -67,59 +110,47 @@ def print_json(obj) -> None:
     sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
 
 
+def warn(message: str) -> None:
+    """One yellow ``Warning:`` line on stderr (the message is printed as plain text)."""
+    err_console.print(f"[yellow]Warning:[/yellow] {escape(message)}", soft_wrap=True)
+
+
+def say(message: str) -> None:
+    """One plain line on stderr."""
+    err_console.print(escape(message), soft_wrap=True)
+
+
 # ------------------------------------------------------------------ upsample / info
 INPUT_PANEL = "Input"
 MODEL_PANEL = "Model"
 OUTPUT_PANEL = "Output"
 
 
-def _format_rate(rate: float) -> str:
-    """4.0 -> '4', 2.5 -> '2.5' (for file names and summaries)."""
-    return f"{rate:g}"
-
-
-def _default_output(input_path: Path, rate: float) -> Path:
-    return input_path.with_name(f"{input_path.stem}_x{_format_rate(rate)}{input_path.suffix}")
-
-
-def _load_model(path: Optional[Path], precision: Optional[str], *, threads: Optional[int], device: str):
-    """The --model file (or the bundled one of --precision), checked against --precision."""
-    from puup.model import Model, default_model_path
-
-    if precision is not None and precision not in defaults.PRECISIONS:
-        raise InputError(f"--precision must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}")
-    net = Model(path if path is not None else default_model_path(precision or "fp32"), threads=threads, device=device)
-    if precision is not None and net.info.precision != precision:
-        hint = f"python -m export.quantize {net.path}" if precision == "int8" else "the original fp32 file"
-        raise InputError(f"--precision {precision}: model {net.path} is {net.info.precision}; use {hint}")
-    return net
-
-
 @app.command(no_args_is_help=True)
 def upsample(
     input: Path = typer.Argument(..., help="Point cloud to upsample: .ply, .xyz/.txt/.pts, .pcd or .las/.laz.", show_default=False),
     rate: Optional[float] = typer.Option(
-        None, "--rate", "-r", help="Total upsampling factor, any real >= 1 [default: the model's rate ** iters].",
+        None, "--rate", "-r", help="Total upsampling factor, any real >= 1 \\[default: the model's rate ** iters].",
         rich_help_panel=MODEL_PANEL, show_default=False,
     ),
     iters: Optional[int] = typer.Option(
-        None, "--iters", "-i", help="Passes of the model, each feeding the next [default: fewest reaching --rate].",
+        None, "--iters", "-i", help="Passes of the model, each feeding the next \\[default: fewest reaching --rate].",
         rich_help_panel=MODEL_PANEL, show_default=False,
     ),
     model: Optional[Path] = typer.Option(
-        None, "--model", "-m", help="ONNX model file [default: the bundled model].", rich_help_panel=MODEL_PANEL,
+        None, "--model", "-m", help="ONNX model file \\[default: the bundled model].", rich_help_panel=MODEL_PANEL,
         show_default=False,
     ),
     threads: Optional[int] = typer.Option(
-        None, "--threads", "-t", min=1, help="CPU threads for onnxruntime [default: all cores].", rich_help_panel=MODEL_PANEL,
+        None, "--threads", "-t", min=1, help="CPU threads for onnxruntime \\[default: all cores].", rich_help_panel=MODEL_PANEL,
         show_default=False,
     ),
     precision: Optional[str] = typer.Option(
         None, "--precision", help="fp32, or int8: the bundled model's 8-bit copy, about 2x faster on CPU "
-        "(cost in docs/benchmarks.md) [default: the model file's].", rich_help_panel=MODEL_PANEL, show_default=False,
+        "(cost in docs/benchmarks.md) \\[default: the model file's].", rich_help_panel=MODEL_PANEL, show_default=False,
     ),
     device: str = typer.Option("cpu", "--device", help="cpu, or cuda (needs the onnxruntime-gpu package).", rich_help_panel=MODEL_PANEL),
-    seed: int = typer.Option(0, "--seed", help="Seed of the FPS start points; same seed, same output.", rich_help_panel=MODEL_PANEL),
+    seed: int = typer.Option(defaults.SEED, "--seed", help="Seed of the FPS start points; same seed, same output.", rich_help_panel=MODEL_PANEL),
     refine: bool = typer.Option(
         True, "--refine/--no-refine", help="Refine the network's points: spread clumps apart, project onto a quadric fitted "
         "to the input's nearest points, keep them inside the input's extent (docs/usage.md); --no-refine: the network alone.",
@@ -151,31 +182,16 @@ def upsample(
     Example: puup upsample scan.ply            (x4 with the bundled model, writes scan_x4.ply)
              puup upsample scan.pcd --iters 2  (x16 in two passes)
     """
-    import time
-
-    from puup.io import point_format, read_points, write_points
-    from puup.upsample import carry_attributes, plan_passes, upsample_points
+    from puup.api import Upsampler
 
     with handle_errors(verbose):
-        t0 = time.perf_counter()
-        point_format(input)
-        if output is not None:
-            point_format(output)
-        net = _load_model(model, precision, threads=threads, device=device)
-        cloud = read_points(input)
-        plans = plan_passes(len(cloud.points), net.rate, rate=rate, iters=iters)
-        total_rate = rate if rate is not None else plans[-1].n_out / len(cloud.points)
-        out_path = output if output is not None else _default_output(input, total_rate)
-        if out_path.exists() and not force:
-            raise InputError(f"{out_path} exists; pass --force to overwrite or choose another -o")
+        up = Upsampler(model, precision=precision, threads=threads, device=device)
+        out = up.check_output(input, output, rate=rate, iters=iters, force=force)
         if reconstruct:
-            from puup.reconstruct import check_mesh_output, default_mesh_path
+            from puup.meshing import check_mesh_output, default_mesh_path
 
-            check_mesh_output(default_mesh_path(out_path), force=force)
-        if cloud.n_dropped and not quiet:
-            err_console.print(f"[yellow]Warning:[/yellow] dropped {cloud.n_dropped:,} points with non-finite coordinates")
-        task = None
-        progress = _start_progress(quiet)
+            check_mesh_output(default_mesh_path(out), force=force)
+        progress, task = _start_progress(quiet), None
 
         def on_pass(i: int, n: int, n_in: int) -> None:
             nonlocal task
@@ -187,45 +203,32 @@ def upsample(
                 progress.update(task, completed=done, total=total)
 
         try:
-            result = upsample_points(
-                cloud.points, net, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, on_pass=on_pass, on_batch=on_batch
-            )
+            done = up.upsample_file(input, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
+                                    refine=refine, spread=spread, on_pass=on_pass, on_batch=on_batch)
         finally:
             if progress is not None:
                 progress.stop()
-        attributes = {} if xyz_only else carry_attributes(cloud.points, cloud.attributes, result.points)
-        written = write_points(out_path, result.points, attributes=attributes, source=cloud.source, force=force)
-        seconds = time.perf_counter() - t0
-        passes = " then ".join(f"x{net.rate} ({p.patches:,} patches)" for p in result.passes)
+        if done.result.dropped_nonfinite and not quiet:
+            warn(f"dropped {done.result.dropped_nonfinite:,} points with non-finite coordinates")
         if as_json:
-            print_json({
-                "output": str(written), "input_points": len(cloud.points), "dropped_nonfinite": cloud.n_dropped,
-                "output_points": len(result.points), "rate": total_rate, "model": str(net.path), "precision": net.info.precision, "refine": refine,
-                "spread": spread if refine else 0,
-                "device": net.device, "seconds": seconds,
-                "passes": [vars(p) for p in result.passes], "attributes": sorted(attributes),
-            })
+            print_json(done.as_dict())
         else:
-            sys.stdout.write(f"{written}\n")
+            sys.stdout.write(f"{done.path}\n")
         if not quiet:
-            err_console.print(
-                f"Wrote {written} ({len(result.points):,} points = x{_format_rate(total_rate)} of {len(cloud.points):,}; "
-                f"{passes}, merged to {len(result.points):,}; {seconds:.1f} s)"
-                + ("" if reconstruct else f" -> puup reconstruct {written}")
-            )
+            say(done.summary(up.rate) + ("" if reconstruct else f" -> puup reconstruct {done.path}"))
         if reconstruct:
-            from puup.reconstruct import reconstruct_file
+            from puup.api import reconstruct as make_mesh
 
-            mesh = reconstruct_file(written, force=force)
+            mesh = make_mesh(done.path, force=force)
             if not as_json:
                 sys.stdout.write(f"{mesh.path}\n")
             if not quiet:
-                err_console.print(mesh.summary())
+                say(mesh.summary())
 
 
 @app.command(no_args_is_help=False)
 def info(
-    model: Optional[Path] = typer.Argument(None, help="ONNX model file [default: the bundled model].", show_default=False),
+    model: Optional[Path] = typer.Argument(None, help="ONNX model file \\[default: the bundled model].", show_default=False),
     as_json: bool = typer.Option(False, "--json", help="Print the metadata as JSON."),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures."),
 ):
@@ -242,7 +245,6 @@ def info(
         if as_json:
             print_json({"path": str(net.path), **meta})
             return
-        from rich.console import Console
         from rich.table import Table
 
         training, scores = meta.get("training", {}), meta.get("metrics", {})
@@ -262,11 +264,11 @@ def info(
         ]
         if "val_cd" in scores:
             rows.append(("validation", f"CD {scores['val_cd'] * 1e3:.3f}e-3, P2S {scores.get('val_p2s', float('nan')) * 1e3:.3f}e-3"))
-        table = Table(title=str(net.path), show_header=False)
+        table = Table(title=escape(str(net.path)), show_header=False)
         for key, value in rows:
-            table.add_row(key, str(value))
+            table.add_row(escape(key), escape(str(value)))
         Console().print(table)
-        err_console.print("All metadata: puup info --json")
+        say("All metadata: puup info --json")
 
 # ------------------------------------------------------------------ eval
 
@@ -280,7 +282,7 @@ def _eval_summary_table(title: str, values: dict):
     (deviation x1e2 as PU-Net; P2F, CD, HD x1e3 as PU-GAN/PU-GCN; NUC unscaled)."""
     from rich.table import Table
 
-    table = Table(title=title)
+    table = Table(title=escape(title))
     for name in ("Metric", "Value", "x1e2 (PU-Net)", "x1e3 (PU-GCN)"):
         table.add_column(name, justify="left" if name == "Metric" else "right")
     table.add_row("P2F / deviation mean", f"{values['p2f_mean']:.6g}", f"{values['deviation_mean_in_1e-2']:.4f}",
@@ -309,7 +311,7 @@ def _eval_shapes_table(shapes: list):
     for s in shapes:
         nuc = list(s["nuc"].values())
         table.add_row(
-            s["name"], f"{s['n_points']:,}", f"{s['p2f_mean_in_1e-3']:.4f}", f"{nuc[0]:.4f}", f"{nuc[-1]:.4f}",
+            escape(s["name"]), f"{s['n_points']:,}", f"{s['p2f_mean_in_1e-3']:.4f}", f"{nuc[0]:.4f}", f"{nuc[-1]:.4f}",
             f"{s['cd_in_1e-3']:.4f}" if s.get("cd") is not None else "-",
             f"{s['hd_in_1e-3']:.4f}" if s.get("hd") is not None else "-",
         )
@@ -358,19 +360,16 @@ def eval_command(
     Example: puup eval chair_x4.xyz --mesh chair.off --gt chair_gt.xyz
              puup eval results/ --mesh-dir meshes/ --gt-dir gt/ --json
     """
-    import time
-
     from puup import metrics
 
     with handle_errors(verbose):
-        t0 = time.perf_counter()
-        options = dict(n_disks=disks, seed=seed, normalise_mesh=normalise)
-        if pred.is_dir():
+        folder = pred.is_dir()
+        if folder:
             if mesh is not None or gt is not None:
                 raise InputError(f"{pred} is a folder: give --mesh-dir (and --gt-dir), not --mesh/--gt")
             if mesh_dir is None:
                 raise InputError(f"{pred} is a folder: give --mesh-dir with a mesh of the same name for each file")
-            pairs = metrics.pair_folder_files(pred, mesh_dir, gt_dir)
+            count = len(metrics.pair_folder_files(pred, mesh_dir, gt_dir))
         else:
             if not pred.exists():
                 raise InputError(f"prediction {pred} does not exist; check the path")
@@ -378,40 +377,37 @@ def eval_command(
                 raise InputError(f"{pred} is a file: give --mesh (and --gt), not --mesh-dir/--gt-dir")
             if mesh is None:
                 raise InputError(f"give the ground-truth surface of {pred} with --mesh MESH")
-            pairs = [(pred.stem, pred, mesh, gt)]
-        task = None
+            count = 1
         progress = _start_progress(quiet)
-        if progress is not None:
-            task = progress.add_task("evaluating", total=len(pairs))
-        shapes = []
+        task = progress.add_task("evaluating", total=count) if progress is not None else None
+
+        def on_shape(name: str) -> None:
+            if progress is not None:
+                progress.update(task, description=f"evaluated {name}")
+                progress.advance(task)
+
+        from puup.api import evaluate
+
         try:
-            for name, pred_path, mesh_path, gt_path in pairs:
-                if progress is not None:
-                    progress.update(task, description=f"evaluating {name}")
-                shapes.append(metrics.evaluate_files(pred_path, mesh_path, gt_path, **options))
-                if progress is not None:
-                    progress.advance(task)
+            result = evaluate(pred, mesh=mesh_dir if folder else mesh, gt=gt_dir if folder else gt,
+                              n_disks=disks, seed=seed, normalise_mesh=normalise, **({"progress": on_shape} if folder else {}))
         finally:
             if progress is not None:
                 progress.stop()
-        seconds = time.perf_counter() - t0
-        if pred.is_dir():
-            pooled = metrics.pool_evaluations(shapes)
-            result = {"shapes": [s.to_dict() for s in shapes], "pooled": pooled, "seconds": seconds}
-        else:
-            result = shapes[0].to_dict()
+        shapes = result.shapes if folder else [result]
         if as_json:
-            print_json(result)
+            print_json(result.to_dict())
         else:
             out = Console()
-            if pred.is_dir():
-                out.print(_eval_shapes_table(result["shapes"]))
-                out.print(_eval_summary_table(f"Pooled over {len(shapes)} shapes", pooled))
+            if folder:
+                out.print(_eval_shapes_table([s.to_dict() for s in shapes]))
+                out.print(_eval_summary_table(f"Pooled over {len(shapes)} shapes", result.pooled))
             else:
-                out.print(_eval_summary_table(f"{pred.name} vs {mesh.name}", result))
+                out.print(_eval_summary_table(f"{pred.name} vs {mesh.name}", result.to_dict()))
         if not quiet:
             approx = any(s.emd_exact is False for s in shapes)
-            err_console.print(
+            seconds = result.seconds
+            say(
                 f"Evaluated {len(shapes)} shape{'s' * (len(shapes) != 1)} ({sum(s.n_points for s in shapes):,} points, "
                 f"{disks} geodesic disks each; {seconds:.1f} s)"
                 + ("; EMD approximate (random subsets)" if approx else "")
@@ -467,7 +463,7 @@ def reconstruct(
     Example: puup reconstruct scan_x4.ply                  (writes scan_x4_mesh.ply)
              puup reconstruct scan.pcd -o scan.obj --depth 10
     """
-    from puup.reconstruct import reconstruct_file
+    from puup.api import reconstruct as make_mesh
 
     with handle_errors(verbose):
         progress = None
@@ -484,10 +480,10 @@ def reconstruct(
             if progress is not None:
                 if tasks:
                     progress.update(tasks[-1], visible=False)
-                tasks.append(progress.add_task(name, total=None))
+                tasks.append(progress.add_task(escape(name), total=None))
 
         try:
-            result = reconstruct_file(
+            result = make_mesh(
                 input, output, force=force, normals=normals, depth=depth, scale=scale, linear_fit=linear_fit,
                 trim_quantile=trim_quantile, orient_k=orient_k, threads=threads, on_stage=on_stage,
             )
@@ -501,12 +497,10 @@ def reconstruct(
             sys.stdout.write(f"{result.path}\n")
         if not quiet:
             if result.dropped_nonfinite:
-                err_console.print(f"[yellow]Warning:[/yellow] dropped {result.dropped_nonfinite:,} points with non-finite coordinates")
-            from rich.markup import escape
-
+                warn(f"dropped {result.dropped_nonfinite:,} points with non-finite coordinates")
             if rec.orientation_note:
-                err_console.print(f"[yellow]Warning:[/yellow] {escape(rec.orientation_note)}", soft_wrap=True)
-            err_console.print(escape(result.summary()), soft_wrap=True)
+                warn(rec.orientation_note)
+            say(result.summary())
 
 
 # ------------------------------------------------------------------ train

@@ -95,16 +95,18 @@ class Model:
         import onnxruntime as ort
 
         self.path = Path(path) if path is not None else default_model_path()
+        if self.path.is_dir():
+            raise InputError(f"{{model}} {self.path} is a folder; give an .onnx model file", params=["model"])
         if not self.path.is_file():
-            raise InputError(f"model file {self.path} does not exist; check --model")
+            raise InputError(f"{{model}} {self.path} does not exist; check the path", params=["model"])
         if device not in defaults.DEVICES:
-            raise InputError(f"--device must be one of {', '.join(defaults.DEVICES)}, got {device!r}")
+            raise InputError(f"{{device}} must be one of {', '.join(defaults.DEVICES)}, got {device!r}", params=["device"])
         providers = ["CPUExecutionProvider"]
         if device == "cuda":
             if "CUDAExecutionProvider" not in ort.get_available_providers():
                 raise InputError(
-                    "--device cuda needs onnxruntime with CUDA (pip uninstall onnxruntime && pip install onnxruntime-gpu) "
-                    "and a CUDA GPU; this onnxruntime has " + ", ".join(ort.get_available_providers())
+                    "{device} cuda needs onnxruntime with CUDA (pip uninstall onnxruntime && pip install onnxruntime-gpu) "
+                    "and a CUDA GPU; this onnxruntime has " + ", ".join(ort.get_available_providers()), params=["device"]
                 )
             providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
         self.device = device
@@ -118,7 +120,7 @@ class Model:
             self.session = ort.InferenceSession(str(self.path), options, providers=providers)
         except Exception as exc:  # onnxruntime raises its own exception types
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise InputError(f"model file {self.path} is not a loadable ONNX model ({first[:160]}); check --model") from None
+            raise InputError(f"{{model}} {self.path} is not a loadable ONNX model ({first[:160]})", params=["model"]) from None
         props = self.session.get_modelmeta().custom_metadata_map
         self.info = parse_metadata(dict(props), self.path)
         inputs = self.session.get_inputs()

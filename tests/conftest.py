@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+# The project's shared data: ../shared/data beside the checkout. Every test finds it through
+# the `shared_data` fixture; in CI (CI=true) a missing folder fails the run instead of skipping.
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def pytest_sessionstart(session):
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes") and not SHARED.is_dir():
+        raise pytest.UsageError(f"shared data folder {SHARED} is missing; CI needs ../shared/data beside the checkout")
 
 
 def assert_close(actual, expected, *, atol: float = 0.0, rtol: float = 0.0) -> None:
@@ -20,7 +28,9 @@ def assert_close(actual, expected, *, atol: float = 0.0, rtol: float = 0.0) -> N
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     if not SHARED.is_dir():
-        pytest.skip(f"shared data folder {SHARED} is not present")
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"shared data folder {SHARED} is missing in CI")
+        pytest.skip(f"shared data folder {SHARED} is not present (it lives in ../shared/data beside the checkout)")
     return SHARED
 
 

@@ -123,12 +123,12 @@ def test_corrupt_model_exits_2(cloud, tmp_path):
 
 
 def test_runtime_failure_exits_1_and_leaves_no_file(cloud, monkeypatch):
-    import puup.upsample
+    import puup.pipeline
 
     def boom(*a, **k):
         raise RuntimeError("simulated failure")
 
-    monkeypatch.setattr(puup.upsample, "upsample_points", boom)
+    monkeypatch.setattr(puup.pipeline, "upsample_points", boom)
     res = runner.invoke(app, ["upsample", str(cloud)])
     assert res.exit_code == 1 and "simulated failure" in res.stderr
     assert not cloud.with_name("scan_x4.xyz").exists()
@@ -173,7 +173,7 @@ def test_runtime_never_imports_torch():
     import subprocess
     import sys
 
-    code = "import puup.cli, puup.upsample, puup.io, puup.model, sys; print('torch' in sys.modules)"
+    code = "import puup.cli, puup.pipeline, puup.io, puup.model, sys; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

@@ -128,7 +128,7 @@ def test_refuses_to_overwrite_the_input(tmp_path):
 
 
 def _write_mesh_files(tmp_path):
-    from puup.reconstruct import write_mesh
+    from puup.meshing import write_mesh
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
@@ -178,7 +178,7 @@ def test_bad_options_are_one_line_and_write_nothing(cloud, tmp_path, args, messa
 
 
 def test_runtime_failure_is_exit_1_and_writes_nothing(cloud, tmp_path, monkeypatch):
-    from puup import reconstruct as rc
+    from puup import meshing as rc
     from puup.errors import PuupError
 
     def fail(*args, **kwargs):
@@ -191,7 +191,7 @@ def test_runtime_failure_is_exit_1_and_writes_nothing(cloud, tmp_path, monkeypat
 
 
 def test_failed_write_leaves_no_file(cloud, tmp_path, monkeypatch):
-    from puup import reconstruct as rc
+    from puup import meshing as rc
 
     def broken_writer(vertices, faces):
         def write(file):

@@ -63,7 +63,7 @@ def test_corrupt_model_file(tmp_path):
 
 
 def test_missing_model_file(tmp_path):
-    with pytest.raises(InputError, match="does not exist; check --model"):
+    with pytest.raises(InputError, match="^model .* does not exist; check the path"):
         Model(tmp_path / "nope.onnx")
 
 
@@ -90,7 +90,7 @@ def test_cuda_without_the_gpu_package_is_named(tiny_model):
     _, path = tiny_model
     if "CUDAExecutionProvider" in ort.get_available_providers():
         pytest.skip("this onnxruntime has CUDA")
-    with pytest.raises(InputError, match="--device cuda needs onnxruntime with CUDA"):
+    with pytest.raises(InputError, match="^device cuda needs onnxruntime with CUDA"):
         Model(path, device="cuda")
-    with pytest.raises(InputError, match="--device must be one of cpu, cuda, got 'tpu'"):
+    with pytest.raises(InputError, match="^device must be one of cpu, cuda, got .tpu."):
         Model(path, device="tpu")

@@ -136,7 +136,7 @@ def make_validation_set(val_dir: Path, *, n_input: int = VAL_INPUT_POINTS, rate:
 def validate(runner, items: list[dict]) -> dict:
     """Mean Chamfer (PU-GAN convention) and point-to-surface distance over the val set."""
     from puup.metrics import chamfer_distance, point_to_surface
-    from puup.upsample import upsample_points
+    from puup.pipeline import upsample_points
 
     cds, p2s = [], []
     for item in items:

@@ -1,11 +1,11 @@
-"""puup.reconstruct: normals, orientation and its fallback, Poisson, trimming, pieces, writing."""
+"""puup.meshing: normals, orientation and its fallback, Poisson, trimming, pieces, writing."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from puup import reconstruct as rc
+from puup import meshing as rc
 from puup.errors import InputError, PuupError
 from puup.io import read_mesh, write_points
 from conftest import assert_close

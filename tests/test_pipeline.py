@@ -4,7 +4,7 @@ from scipy.spatial import cKDTree
 
 from puup.errors import InputError
 from puup.model import Model
-from puup.upsample import plan_passes, upsample_points
+from puup.pipeline import plan_passes, upsample_points
 
 
 def sphere(n, seed=0):
@@ -32,17 +32,17 @@ def test_plan_passes(rate, iters, want):
 
 
 def test_plan_rejects_rate_below_one():
-    with pytest.raises(InputError, match="--rate must be a number >= 1, got 0.5"):
+    with pytest.raises(InputError, match="^rate must be a number >= 1, got 0.5"):
         plan_passes(100, 4, rate=0.5)
 
 
 def test_plan_rejects_too_few_iters():
-    with pytest.raises(InputError, match="--rate 20 needs 3 passes"):
+    with pytest.raises(InputError, match="^rate 20 needs 3 passes of the model.s x4, but iters is 2; raise iters to 3"):
         plan_passes(100, 4, rate=20, iters=2)
 
 
 def test_plan_rejects_zero_iters():
-    with pytest.raises(InputError, match="--iters must be >= 1"):
+    with pytest.raises(InputError, match="^iters must be >= 1"):
         plan_passes(100, 4, iters=0)
 
 
@@ -83,7 +83,7 @@ def test_upsample_rejects_coincident_points(tiny_model):
 
 
 def test_carry_attributes_from_nearest_input_point():
-    from puup.upsample import carry_attributes
+    from puup.pipeline import carry_attributes
 
     src = np.array([[0.0, 0, 0], [10, 0, 0]])
     attrs = {"colors": np.array([[255, 0, 0], [0, 0, 255]], np.uint8), "intensity": np.array([1.5, 7.0], np.float32)}

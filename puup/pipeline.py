@@ -63,18 +63,18 @@ def plan_passes(n: int, model_rate: int, *, rate: float | None = None, iters: in
     exactly round(rate * n). rate 2 -> one x4 pass, FPS to 2n; rate 16 -> two passes.
     """
     if iters is not None and iters < 1:
-        raise InputError(f"--iters must be >= 1, got {iters}")
+        raise InputError(f"{{iters}} must be >= 1, got {iters}", params=["iters"])
     if rate is None:
         rate = float(model_rate ** (iters or 1))
     if not math.isfinite(rate) or rate < 1:
-        raise InputError(f"--rate must be a number >= 1, got {rate}")
+        raise InputError(f"{{rate}} must be a number >= 1, got {rate}", params=["rate"])
     needed = max(1, math.ceil(math.log(rate) / math.log(model_rate) - RATE_TOLERANCE))
     if iters is None:
         iters = needed
     elif iters < needed:
         raise InputError(
-            f"--rate {rate:g} needs {needed} passes of the model's x{model_rate}, but --iters is {iters}; "
-            f"raise --iters to {needed} or leave it out"
+            f"{{rate}} {rate:g} needs {needed} passes of the model's x{model_rate}, but {{iters}} is {iters}; "
+            f"raise {{iters}} to {needed} or leave it out", params=["rate", "iters"]
         )
     plans, current = [], n
     for i in range(iters):

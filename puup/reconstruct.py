@@ -15,7 +15,7 @@ The pipeline of ``puup reconstruct`` (and of ``puup upsample --reconstruct``):
 3. removal of the vertices whose sample density is below the ``trim_quantile`` quantile
    (where Poisson extrapolated far from the points), then of connected pieces smaller
    than ``MIN_PIECE_FRACTION`` of the largest piece's area;
-4. the mesh written as PLY, OBJ or STL by extension, atomically.
+4. the mesh written as PLY, OBJ or STL by extension, atomically (`puup.io.write_mesh`).
 
 open3d is imported inside the functions that need it (``puup --help`` stays instant).
 """
@@ -23,23 +23,19 @@ open3d is imported inside the functions that need it (``puup --help`` stays inst
 from __future__ import annotations
 
 import contextlib
-import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Callable, Literal, NamedTuple
+from typing import Callable, Literal, NamedTuple
 
 import numpy as np
 
 from puup import defaults
 from puup.errors import InputError, PuupError
+from puup.io import check_mesh_output, check_point_input, point_format, read_points, write_mesh
 
 NormalsMode = Literal["estimate", "keep"]
 NORMALS_MODES = ("estimate", "keep")
-# Output extension -> mesh format written by write_mesh.
-MESH_OUTPUT_SUFFIXES = {".ply": "ply", ".obj": "obj", ".stl": "stl"}
-# Bytes of a PLY file read to find its header (headers are a few hundred bytes).
-PLY_HEADER_LIMIT = 1 << 16
 
 
 # ----------------------------------------------------------------------------- checks
@@ -95,55 +91,6 @@ def check_surface_points(points: np.ndarray, *, min_points: int = defaults.RECON
     if extents[1] < defaults.COLLINEAR_TOLERANCE * extents[0]:
         raise InputError(f"all {n:,} points are collinear; a surface needs points spread in two directions")
     return extents
-
-
-def _ply_face_count(path: Path) -> int:
-    """Faces declared by a PLY header (``element face N``), 0 when none or unreadable."""
-    with open(path, "rb") as file:
-        head = file.read(PLY_HEADER_LIMIT)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
-        return 0  # read_points reports malformed headers
-    for line in head[:end].decode("ascii", errors="replace").splitlines():
-        words = line.split()
-        if len(words) == 3 and words[0] == "element" and words[1] in ("face", "tristrips") and words[2].isdigit():
-            if int(words[2]) > 0:
-                return int(words[2])
-    return 0
-
-
-def _mesh_face_count(path: Path) -> int:
-    """Triangles of an OBJ/OFF/STL file, read through open3d (0 when it has none)."""
-    from puup._open3d import import_open3d
-
-    o3d = import_open3d()
-    with _quiet_open3d(o3d):
-        mesh = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False, print_progress=False)
-    return len(mesh.triangles)
-
-
-def check_point_input(path: str | Path) -> None:
-    """Raise InputError when ``path`` is missing or is a mesh rather than a point cloud.
-
-    A mesh is an .obj/.off/.stl file with faces, or a .ply whose header declares faces;
-    the message says how many. Other extensions are left to ``puup.io.point_format``.
-    """
-    from puup.io import MESH_SUFFIXES, POINT_SUFFIXES
-
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"point file {path} does not exist; check the path")
-    if path.is_dir():
-        raise InputError(f"{path} is a directory; give a point file ({', '.join(POINT_SUFFIXES)})")
-    suffix = path.suffix.lower()
-    if suffix == ".ply":
-        n_faces = _ply_face_count(path)
-    elif suffix in MESH_SUFFIXES and suffix not in POINT_SUFFIXES:
-        n_faces = _mesh_face_count(path)
-    else:
-        return
-    if n_faces:
-        raise InputError(f"{path} looks like a mesh ({n_faces:,} faces); give a point cloud")
 
 
 # ----------------------------------------------------------------------------- normals
@@ -560,101 +507,6 @@ def reconstruct_points(
     )  # fmt: skip
 
 
-# ----------------------------------------------------------------------------- writing
-
-
-def _ply_mesh_writer(vertices: np.ndarray, faces: np.ndarray) -> Callable[[BinaryIO], None]:
-    """Binary little-endian PLY: double x y z (no precision lost), uchar-counted int indices."""
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment written by puup reconstruct\n"
-        f"element vertex {len(vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
-        f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n"
-    ).encode("ascii")
-    table = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
-    table["n"] = 3
-    table["v"] = faces
-
-    def write(file: BinaryIO) -> None:
-        file.write(header)
-        file.write(np.ascontiguousarray(vertices, dtype="<f8").tobytes())
-        file.write(table.tobytes())
-
-    return write
-
-
-def _obj_mesh_writer(vertices: np.ndarray, faces: np.ndarray) -> Callable[[BinaryIO], None]:
-    """Wavefront OBJ: ``v x y z`` with 17 significant digits (read back bit-exact), ``f a b c`` 1-based."""
-
-    def write(file: BinaryIO) -> None:
-        file.write(b"# written by puup reconstruct\n")
-        np.savetxt(file, vertices, fmt="v %.17g %.17g %.17g")
-        np.savetxt(file, faces + 1, fmt="f %d %d %d")
-
-    return write
-
-
-def _stl_mesh_writer(vertices: np.ndarray, faces: np.ndarray) -> Callable[[BinaryIO], None]:
-    """Binary STL: float32 facet normals and corners (the format stores nothing wider)."""
-    corners = vertices[faces]
-    normals = _unit_rows(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
-    table = np.zeros(len(faces), dtype=[("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
-    table["normal"] = normals
-    table["corners"] = corners
-
-    def write(file: BinaryIO) -> None:
-        file.write(b"binary STL written by puup reconstruct".ljust(80, b" "))
-        file.write(struct.pack("<I", len(faces)))
-        file.write(table.tobytes())
-
-    return write
-
-
-def mesh_output_format(path: str | Path) -> str:
-    """``'ply'``, ``'obj'`` or ``'stl'`` from the extension; InputError for any other."""
-    path = Path(path)
-    fmt = MESH_OUTPUT_SUFFIXES.get(path.suffix.lower())
-    if fmt is None:
-        got = f"extension {path.suffix!r}" if path.suffix else "no extension"
-        raise InputError(f"output {path} has {got}; give a mesh file name ending in {', '.join(MESH_OUTPUT_SUFFIXES)}")
-    return fmt
-
-
-def check_mesh_output(path: str | Path, *, force: bool = False) -> Path:
-    """Raise InputError unless a mesh can be written to ``path``: known extension, not a
-    directory, not an existing file (unless ``force``), in an existing folder."""
-    path = Path(path)
-    mesh_output_format(path)
-    if path.is_dir():
-        raise InputError(f"output {path} is a directory; give a file name ending in {', '.join(MESH_OUTPUT_SUFFIXES)}")
-    if path.exists() and not force:
-        raise InputError(f"{path} exists; pass --force to overwrite or choose another -o")
-    if not path.parent.is_dir():
-        raise InputError(f"output folder {path.parent} does not exist; create it first")
-    return path
-
-
-def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, force: bool = False) -> Path:
-    """Write a triangle mesh as PLY (binary, double), OBJ (text) or STL (binary, float32).
-
-    vertices: (V, 3) finite floats; faces: (F, 3) int indices, F >= 1. The format follows
-    the extension. The mesh goes to a temporary file beside ``path`` that is renamed over
-    it, so a failed write leaves no partial file. Returns ``path``.
-    Raises InputError for a bad target (see `check_mesh_output`), ValueError for bad arrays.
-    """
-    from puup.io import _write_atomically
-
-    path = check_mesh_output(path, force=force)
-    vertices, faces = _check_mesh_arrays(vertices, faces)
-    if len(faces) == 0:
-        raise ValueError("faces is empty: there is no mesh to write")
-    if not np.isfinite(vertices).all():
-        raise ValueError("vertices must be finite")
-    fmt = mesh_output_format(path)
-    writer = {"ply": _ply_mesh_writer, "obj": _obj_mesh_writer, "stl": _stl_mesh_writer}[fmt](vertices, faces)
-    _write_atomically(path, writer)
-    return path
-
-
 # ----------------------------------------------------------------------------- files
 
 
@@ -713,8 +565,6 @@ def reconstruct_file(
     (and orient) or "keep" the file's. Everything that can be checked before the work is
     checked first, so bad options or files (InputError, exit 2) never leave an output file.
     """
-    from puup.io import point_format, read_points
-
     input_path = Path(input_path)
     if normals not in NORMALS_MODES:
         import difflib

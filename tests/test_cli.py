@@ -135,16 +135,16 @@ def test_runtime_failure_exits_1_and_leaves_no_file(cloud, monkeypatch):
 
 
 def test_failed_write_leaves_no_file(cloud, monkeypatch, tmp_path):
-    import puup.io
+    from puup.io import POINT_FORMATS
 
-    def partial_writer(points, attributes, **kwargs):
+    def partial_writer(path, points, attributes, source):
         def write(file):
             file.write(b"12.0 3.0 4")  # some bytes reach the temporary file, then the disk fills
             raise OSError("No space left on device")
 
         return write
 
-    monkeypatch.setattr(puup.io, "_text_writer", partial_writer)
+    monkeypatch.setitem(POINT_FORMATS, ".xyz", POINT_FORMATS[".xyz"]._replace(write=partial_writer))
     out = tmp_path / "out"
     out.mkdir()
     res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out / "o.xyz")])

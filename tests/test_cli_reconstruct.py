@@ -128,7 +128,7 @@ def test_refuses_to_overwrite_the_input(tmp_path):
 
 
 def _write_mesh_files(tmp_path):
-    from puup.reconstruct import write_mesh
+    from puup.io import write_mesh
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
@@ -191,7 +191,7 @@ def test_runtime_failure_is_exit_1_and_writes_nothing(cloud, tmp_path, monkeypat
 
 
 def test_failed_write_leaves_no_file(cloud, tmp_path, monkeypatch):
-    from puup import reconstruct as rc
+    from puup.io import MESH_FORMATS
 
     def broken_writer(vertices, faces):
         def write(file):
@@ -200,7 +200,7 @@ def test_failed_write_leaves_no_file(cloud, tmp_path, monkeypatch):
 
         return write
 
-    monkeypatch.setattr(rc, "_ply_mesh_writer", broken_writer)
+    monkeypatch.setitem(MESH_FORMATS, ".ply", MESH_FORMATS[".ply"]._replace(write=broken_writer))
     line = one_error_line(run(cloud, "--depth", DEPTH), 1, prefix="Failed:")
     assert "No space left on device" in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.xyz"]

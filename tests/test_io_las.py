@@ -1,4 +1,4 @@
-"""Tests for puup.io on LAS and LAZ files (through laspy and lazrs)."""
+"""Tests for puup.io.las: LAS and LAZ files (through laspy and lazrs)."""
 
 from __future__ import annotations
 
@@ -12,17 +12,24 @@ import pytest
 
 from puup import io as pio
 from puup.errors import InputError
-from puup.io import point_format, read_points, write_points
+from puup.io import las, point_format, read_points, write_points
 
-AUTZEN = Path("/work/shared/data/scans/autzen_trim.las")
 HAS_LASPY = importlib.util.find_spec("laspy") is not None
 HAS_LAZRS = importlib.util.find_spec("lazrs") is not None
 
 needs_laspy = pytest.mark.skipif(not HAS_LASPY, reason="laspy is not installed")
-needs_autzen = pytest.mark.skipif(not AUTZEN.is_file(), reason=f"{AUTZEN} is not here")
 LAS = pytest.param(".las", marks=needs_laspy)
 LAZ = pytest.param(".laz", marks=pytest.mark.skipif(not (HAS_LASPY and HAS_LAZRS), reason="laspy/lazrs missing"))
 SUFFIXES = [LAS, LAZ]
+
+
+@pytest.fixture
+def autzen(shared_data) -> Path:
+    """The shared Autzen LAS 1.2 scan (110,000 points, format 3, a CRS)."""
+    path = shared_data / "scans" / "autzen_trim.las"
+    if not path.is_file():
+        pytest.skip(f"{path} is not here")
+    return path
 
 
 def assert_on_grid(actual: np.ndarray, expected: np.ndarray, scale) -> None:
@@ -165,7 +172,7 @@ def test_intensity_is_rounded_and_clipped(tmp_path):
     ],
 )
 def test_las_colors_to_uint8(rgb, expected, depth):
-    colors, found = pio._las_colors_to_uint8(np.array(rgb, dtype=np.uint16))
+    colors, found = las._las_colors_to_uint8(np.array(rgb, dtype=np.uint16))
     assert found == depth
     assert colors.dtype == np.uint8
     np.testing.assert_array_equal(colors, expected)
@@ -192,10 +199,9 @@ def test_color_depth_of_the_source_is_kept(tmp_path, scale, depth):
 # ----------------------------------------------------------------------------------------
 
 
-@needs_autzen
 @pytest.mark.parametrize("suffix", SUFFIXES)
-def test_autzen_round_trip_is_exact(tmp_path, suffix):
-    cloud = read_points(AUTZEN)
+def test_autzen_round_trip_is_exact(tmp_path, autzen, suffix):
+    cloud = read_points(autzen)
     assert cloud.points.shape == (110_000, 3) and cloud.format == "las" and cloud.n_dropped == 0
     assert set(cloud.attributes) == {"colors", "intensity"}
     assert cloud.source["las_point_format"] == 3 and cloud.source["las_version"] == "1.2"
@@ -209,10 +215,9 @@ def test_autzen_round_trip_is_exact(tmp_path, suffix):
     assert back.source == cloud.source  # grid, format, version, colour depth and CRS records
 
 
-@needs_autzen
 @needs_laspy
-def test_off_grid_points_are_quantised_to_the_source_grid(tmp_path):
-    cloud = read_points(AUTZEN)
+def test_off_grid_points_are_quantised_to_the_source_grid(tmp_path, autzen):
+    cloud = read_points(autzen)
     rng = np.random.default_rng(2)
     points = cloud.points[:1000] + rng.uniform(-0.5, 0.5, size=(1000, 3))  # like upsampled points
     back = read_points(write_points(tmp_path / "up.las", points, source=cloud.source))
@@ -229,7 +234,7 @@ def test_off_grid_points_are_quantised_to_the_source_grid(tmp_path):
      (3, True, 3), (4, False, 1), (5, True, 3), (6, True, 7), (7, False, 6), (8, True, 7), (10, False, 6)],
 )  # fmt: skip
 def test_point_format_follows_source_family(source_format, colors, expected):
-    assert pio._las_point_format(source_format, colors) == expected
+    assert las._las_point_format(source_format, colors) == expected
 
 
 @pytest.mark.parametrize("suffix", SUFFIXES)

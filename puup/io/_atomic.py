@@ -1,0 +1,58 @@
+"""Where outputs go: the checks on a target path and the one atomic writer of puup.
+
+Every file puup writes (points, meshes) goes through `write_atomically`: the bytes are
+written to a temporary file in the target's folder, which is renamed over the target
+only when the write succeeded, so a failed or interrupted write leaves no partial file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import BinaryIO
+
+from puup.errors import InputError
+
+
+def current_umask() -> int:
+    """The process umask (reading it means setting it, so it is set straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def check_output_target(path: Path, suffixes: Iterable[str], *, force: bool, exists_message: str) -> None:
+    """Raise InputError unless a file can be written at ``path``: not a directory (the
+    message lists ``suffixes``), not an existing file unless ``force`` (``exists_message``),
+    in an existing folder. The extension is the caller's to check."""
+    if path.is_dir():
+        raise InputError(f"output {path} is a directory; give a file name ending in {', '.join(suffixes)}")
+    if path.exists() and not force:
+        raise InputError(exists_message)
+    if not path.parent.is_dir():
+        raise InputError(f"output folder {path.parent} does not exist; create it first")
+
+
+def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    """Run ``write`` on a temporary file beside ``path``, then rename it over ``path``.
+
+    On any exception the temporary file is removed and the exception re-raised.
+    Raises InputError when the folder does not let a file be created.
+    """
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except PermissionError as exc:
+        raise InputError(f"cannot write to folder {path.parent} (permission denied); choose another output") from exc
+    try:
+        with os.fdopen(fd, "wb") as file:
+            write(file)
+        # mkstemp creates the file 0600; give it the permissions a plain open() would.
+        os.chmod(tmp, 0o666 & ~current_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,271 @@
+"""PLY point sets, and the one PLY header parser (also what counts the faces of a PLY mesh).
+
+ascii, binary_little_endian and binary_big_endian bodies; any element order; list
+properties are walked row by row (the slow path) and skipped.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO, NamedTuple
+
+import numpy as np
+
+from puup.errors import InputError
+from puup.io._columns import Columns, PointCloud, binary_table_writer, finish_cloud, read_point_bytes
+from puup.io.text import parse_text_table
+
+# Bytes of a PLY file read to count its faces (headers are a few hundred bytes).
+PLY_HEADER_LIMIT = 1 << 16
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+_PLY_FORMATS = {"ascii": "", "binary_little_endian": "<", "binary_big_endian": ">"}
+
+
+class _PlyProperty(NamedTuple):
+    name: str
+    dtype: np.dtype  # scalar type, or list item type
+    count_dtype: np.dtype | None  # list length type; None for a scalar property
+
+
+class _PlyElement(NamedTuple):
+    name: str
+    count: int
+    properties: list[_PlyProperty]
+
+
+class _PlyHeader(NamedTuple):
+    byte_order: str  # '' for ascii, '<' or '>' for binary
+    elements: list[_PlyElement]
+    body_offset: int  # bytes from the file start to the first data byte
+    n_lines: int  # header lines, for line numbers in ascii errors
+
+
+def _ply_header_error(path: Path, detail: str) -> InputError:
+    return InputError(f"PLY file {path} has a malformed header ({detail}); re-export it or convert it to .xyz")
+
+
+def _parse_ply_header(path: Path, data: bytes) -> _PlyHeader:
+    """Parse the PLY header: format, elements and their (list) properties, data offset."""
+    if not data.startswith(b"ply"):
+        raise _ply_header_error(path, "it does not start with 'ply'")
+    end = data.find(b"end_header")
+    newline = data.find(b"\n", end)
+    if end < 0 or newline < 0:
+        raise _ply_header_error(path, "no 'end_header' line")
+    lines = data[:newline].decode("ascii", errors="replace").splitlines()
+    byte_order = None
+    elements: list[_PlyElement] = []
+    for line in lines[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        keyword = words[0]
+        if keyword == "format":
+            if len(words) != 3 or words[1] not in _PLY_FORMATS:
+                raise _ply_header_error(path, f"unknown format line {line.strip()!r}")
+            byte_order = _PLY_FORMATS[words[1]]
+        elif keyword == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise _ply_header_error(path, f"bad element line {line.strip()!r}")
+            elements.append(_PlyElement(words[1], int(words[2]), []))
+        elif keyword == "property":
+            if not elements:
+                raise _ply_header_error(path, f"property before any element: {line.strip()!r}")
+            if len(words) == 5 and words[1] == "list" and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
+                prop = _PlyProperty(words[4], np.dtype(_PLY_TYPES[words[3]]), np.dtype(_PLY_TYPES[words[2]]))
+            elif len(words) == 3 and words[1] in _PLY_TYPES:
+                prop = _PlyProperty(words[2], np.dtype(_PLY_TYPES[words[1]]), None)
+            else:
+                raise _ply_header_error(path, f"bad property line {line.strip()!r}")
+            if any(p.name == prop.name for p in elements[-1].properties):
+                raise _ply_header_error(path, f"property {prop.name!r} appears twice")
+            elements[-1].properties.append(prop)
+        elif keyword == "end_header":
+            break
+        else:
+            raise _ply_header_error(path, f"unexpected line {line.strip()!r}")
+    if byte_order is None:
+        raise _ply_header_error(path, "no 'format' line")
+    return _PlyHeader(byte_order, elements, newline + 1, len(lines))
+
+
+def read_ply(path: Path) -> PointCloud:
+    """Read the vertices of a PLY file as a point set (see `read_points`); faces are skipped."""
+    return finish_cloud(path, "ply", _ply_columns(path, read_point_bytes(path)))
+
+
+def count_ply_faces(path: Path) -> int:
+    """Faces declared by a PLY header (the first ``element face N`` or ``element tristrips N``
+    with N > 0), read from the first PLY_HEADER_LIMIT bytes; 0 when there are none or the
+    header is malformed (reading the file as points then reports what is wrong)."""
+    with open(path, "rb") as file:
+        head = file.read(PLY_HEADER_LIMIT)
+    try:
+        header = _parse_ply_header(path, head)
+    except InputError:
+        return 0
+    return next((e.count for e in header.elements if e.name in ("face", "tristrips") and e.count > 0), 0)
+
+
+def _ply_columns(path: Path, data: bytes) -> Columns:
+    """Vertex properties of a PLY file as columns; other elements are skipped."""
+    header = _parse_ply_header(path, data)
+    index = next((i for i, e in enumerate(header.elements) if e.name == "vertex"), None)
+    vertex = header.elements[index] if index is not None else None
+    if vertex is None or not {"x", "y", "z"} <= {p.name.lower() for p in vertex.properties}:
+        raise InputError(f"PLY file {path} has no vertex element with x, y, z properties; give a point file")
+    before = header.elements[:index]
+    if header.byte_order == "":
+        return _read_ply_ascii(path, data, header, before, vertex)
+    return _read_ply_binary(path, data, header, before, vertex)
+
+
+def _read_ply_ascii(
+    path: Path, data: bytes, header: _PlyHeader, before: list[_PlyElement], vertex: _PlyElement
+) -> Columns:
+    text = data[header.body_offset :].decode("ascii", errors="replace")
+    skip = sum(e.count for e in before)  # one line per item in ascii PLY
+    first_line = header.n_lines + skip + 1
+    if vertex.count == 0:
+        values = [np.empty(0) for _ in vertex.properties]
+    elif any(p.count_dtype is not None for p in vertex.properties):
+        rows = text.splitlines()[skip : skip + vertex.count]
+        values = _walk_ply_ascii_rows(path, rows, vertex, first_line)
+    else:
+        table = parse_text_table(
+            path, text, skiprows=skip, max_rows=vertex.count, comments=None, line_offset=header.n_lines
+        )
+        if table.shape[0] < vertex.count:
+            raise InputError(
+                f"PLY file {path} is truncated: its header declares {vertex.count:,} vertices but only "
+                f"{table.shape[0]:,} lines follow; re-export the file"
+            )
+        if table.shape[1] != len(vertex.properties):
+            raise InputError(
+                f"PLY file {path} line {first_line}: {table.shape[1]} values but the header declares "
+                f"{len(vertex.properties)} vertex properties; re-export the file"
+            )
+        values = [table[:, i] for i in range(table.shape[1])]
+    return {p.name: (v, p.dtype) for p, v in zip(vertex.properties, values) if p.count_dtype is None}
+
+
+def _walk_ply_ascii_rows(path: Path, rows: list[str], vertex: _PlyElement, first_line: int) -> list[np.ndarray]:
+    """Slow path for ascii vertices with list properties: scalar values per property (None for lists)."""
+    if len(rows) < vertex.count:
+        raise InputError(
+            f"PLY file {path} is truncated: its header declares {vertex.count:,} vertices but only "
+            f"{len(rows):,} lines follow; re-export the file"
+        )
+    columns: list[list[float]] = [[] for _ in vertex.properties]
+    for number, row in enumerate(rows, start=first_line):
+        tokens = row.split()
+        at = 0
+        try:
+            for prop, column in zip(vertex.properties, columns):
+                if prop.count_dtype is None:
+                    column.append(float(tokens[at]))
+                    at += 1
+                else:
+                    at += 1 + int(tokens[at])
+        except (ValueError, IndexError):
+            raise InputError(
+                f"PLY file {path} line {number} does not match the header's vertex properties; re-export the file"
+            ) from None
+    return [np.asarray(c, dtype=np.float64) for c in columns]
+
+
+def _read_ply_binary(
+    path: Path, data: bytes, header: _PlyHeader, before: list[_PlyElement], vertex: _PlyElement
+) -> Columns:
+    order = header.byte_order
+    offset = header.body_offset
+    for element in before:
+        offset = _skip_ply_binary_element(path, data, offset, element, order)
+    if vertex.count == 0:
+        return {p.name: (np.empty(0), p.dtype) for p in vertex.properties if p.count_dtype is None}
+    if any(p.count_dtype is not None for p in vertex.properties):
+        columns, _ = _walk_ply_binary_element(path, data, offset, vertex, order)
+        return {p.name: (c, p.dtype) for p, c in zip(vertex.properties, columns) if p.count_dtype is None}
+    record = np.dtype([(p.name, p.dtype.newbyteorder(order)) for p in vertex.properties])
+    need = vertex.count * record.itemsize
+    if len(data) - offset < need:
+        raise _ply_truncated(path, vertex, need, len(data) - offset)
+    table = np.frombuffer(data, dtype=record, count=vertex.count, offset=offset)
+    return {p.name: (table[p.name], p.dtype) for p in vertex.properties}
+
+
+def _ply_truncated(path: Path, element: _PlyElement, need: int | None, have: int) -> InputError:
+    wanted = f" ({need:,} bytes)" if need is not None else ""
+    return InputError(
+        f"PLY file {path} is truncated: its header declares {element.count:,} {element.name} items{wanted} "
+        f"but only {have:,} bytes follow; re-export the file"
+    )
+
+
+def _skip_ply_binary_element(path: Path, data: bytes, offset: int, element: _PlyElement, order: str) -> int:
+    """Byte offset just past a binary element (walking its rows if it has list properties)."""
+    if all(p.count_dtype is None for p in element.properties):
+        end = offset + element.count * sum(p.dtype.itemsize for p in element.properties)
+        if end > len(data):
+            raise _ply_truncated(path, element, end - offset, len(data) - offset)
+        return end
+    return _walk_ply_binary_element(path, data, offset, element, order)[1]
+
+
+def _walk_ply_binary_element(
+    path: Path, data: bytes, offset: int, element: _PlyElement, order: str
+) -> tuple[list[np.ndarray | None], int]:
+    """Slow path: walk a binary element with list properties row by row.
+
+    Returns the scalar properties' values (float64, None for list properties) and the
+    byte offset just past the element.
+    """
+    start = offset
+    codes = [struct.Struct(order + (p.count_dtype or p.dtype).char) for p in element.properties]
+    item_sizes = [p.dtype.itemsize for p in element.properties]
+    columns: list[list[float] | None] = [None if p.count_dtype else [] for p in element.properties]
+    try:
+        for _ in range(element.count):
+            for code, size, column in zip(codes, item_sizes, columns):
+                (value,) = code.unpack_from(data, offset)
+                offset += code.size
+                if column is None:
+                    if value < 0:
+                        raise struct.error("negative list length")
+                    offset += int(value) * size
+                else:
+                    column.append(value)
+    except struct.error:
+        raise _ply_truncated(path, element, None, len(data) - start) from None
+    if offset > len(data):
+        raise _ply_truncated(path, element, None, len(data) - start)
+    return [None if c is None else np.asarray(c, dtype=np.float64) for c in columns], offset
+
+
+def ply_writer(
+    path: Path, points: np.ndarray, attributes: dict[str, np.ndarray], source: dict | None = None
+) -> Callable[[BinaryIO], None]:
+    """Writer of a binary_little_endian PLY: double x y z, then float nx ny nz, uchar red
+    green blue and float intensity for the attributes given (``path``, ``source`` unused)."""
+    fields = [("x", "<f8", points[:, 0]), ("y", "<f8", points[:, 1]), ("z", "<f8", points[:, 2])]
+    if "normals" in attributes:
+        fields += [(n, "<f4", attributes["normals"][:, i]) for i, n in enumerate(("nx", "ny", "nz"))]
+    if "colors" in attributes:
+        fields += [(n, "u1", attributes["colors"][:, i]) for i, n in enumerate(("red", "green", "blue"))]
+    if "intensity" in attributes:
+        fields.append(("intensity", "<f4", attributes["intensity"]))
+    ply_names = {"<f8": "double", "<f4": "float", "u1": "uchar"}
+    header = "".join(
+        ["ply\n", "format binary_little_endian 1.0\n", "comment written by puup\n", f"element vertex {len(points)}\n"]
+        + [f"property {ply_names[code]} {name}\n" for name, code, _ in fields]
+        + ["end_header\n"]
+    )
+    return binary_table_writer(header, fields, len(points))

@@ -305,7 +305,7 @@ def reconstruct(data: PointsLike, output_path: str | Path | None = None, **optio
         normals = np.asarray(normals, np.float64)
     result = reconstruct_points(cloud.points, normals=normals, **options)
     if output_path is not None:
-        from puup.meshing import write_mesh
+        from puup.io import write_mesh
 
         write_mesh(output_path, result.vertices, result.faces, force=force)
     return result

@@ -188,7 +188,8 @@ def upsample(
         up = Upsampler(model, precision=precision, threads=threads, device=device)
         out = up.check_output(input, output, rate=rate, iters=iters, force=force)
         if reconstruct:
-            from puup.meshing import check_mesh_output, default_mesh_path
+            from puup.io import check_mesh_output
+            from puup.meshing import default_mesh_path
 
             check_mesh_output(default_mesh_path(out), force=force)
         progress, task = _start_progress(quiet), None

@@ -1,14 +1,18 @@
-"""Upsampling benchmark (issue 3): puup against baselines on the val meshes, two protocols.
+"""Upsampling benchmark (issues 3, 12): puup against baselines, two protocols, clean and noisy inputs.
 
 Protocol A: 2048 Poisson-disk points in, 8192 Poisson-disk ground-truth points (PU-GAN's).
 Protocol B: 5000 uniform random surface points in, 20000 Poisson-disk ground truth.
 Methods (bench/baselines.py): the input itself, midpoint interpolation, Poisson
 reconstruction + Poisson-disk resampling, CGAL's EAR, and puup's model; all x4, each
-returning exactly 4 N points. Metrics (puup/metrics.py): Chamfer and Hausdorff (PU-GCN:
+returning exactly 4 N points, and the floor: a second, independent Poisson-disk sampling
+of the true surface with 4 N points (what a perfect upsampler could score). ``--noise``
+adds rows whose input carries Gaussian noise of sigma p x the mesh's bounding-box diagonal
+(the ground truth stays clean). Metrics (puup/metrics.py): Chamfer and Hausdorff (PU-GCN:
 each cloud in its own unit sphere, squared), point-to-surface distance pooled over all
 points, NUC pooled over shapes (the same disks for every method), seconds per shape.
 
     python bench/upsampling.py                              # both protocols, every val mesh
+    python bench/upsampling.py --split test --protocols A --noise 0.005,0.01   # to report, never to tune
     python bench/upsampling.py --shapes ball,knight --disks 100 --out /tmp/r.json
     python bench/upsampling.py --markdown > section.md     # the docs/benchmarks.md section
 
@@ -40,21 +44,29 @@ from puup.io import read_mesh
 from puup.sampling import normalise_mesh_vertices, sample_poisson_disk, sample_surface_points
 
 ROOT = Path(__file__).resolve().parents[1]
-# The val meshes of issue 3 (the shared data folder beside the checkout).
-MESH_DIR = ROOT.parent / "shared" / "data" / "meshes" / "val"
+# The mesh splits (the shared data folder beside the checkout): train and val to tune, test only to report.
+SPLITS_DIR = ROOT.parent / "shared" / "data" / "meshes"
+MESH_DIR = SPLITS_DIR / "val"
+# Key of the noise draws in the input seeds, apart from the protocols' keys (0, 1).
+NOISE_KEY = 7
+# Key of the floor's second sampling of the surface.
+FLOOR_KEY = 99
 # Upsampling rate of every method: PU-Net's x4.
 RATE = 4
 # Methods, in table order; "input" is the reference row (N points, not 4 N).
 # "puup" is the product's default; "puup no-spread" skips the spreading step (--spread 0: projection
 # and clamping only), "puup no-refine" drops every refinement (what the network alone gives),
 # "puup int8" uses the bundled int8 copy (puup upsample --precision int8).
-METHODS = ("input", "midpoint", "poisson-resample", "EAR", "puup", "puup no-spread", "puup no-refine", "puup int8")
+METHODS = ("input", "floor", "midpoint", "poisson-resample", "EAR", "puup", "puup no-spread", "puup no-refine", "puup int8")
 # NUC columns of the printed table (fractions of the surface area); the JSON has all of
 # defaults.NUC_P_VALUES.
 TABLE_P_VALUES = defaults.NUC_P_VALUES
 # Issue 3's checks: the metrics on which puup must beat each baseline (lower is better).
 CLAIMS = (("midpoint", ("cd", "nuc")), ("EAR", ("cd", "nuc", "p2s_mean")), ("poisson-resample", ("cd", "nuc", "p2s_mean")))
-CLAIM_NAMES = {"cd": "CD", "p2s_mean": "P2S mean"}
+# Issue 12's checks on noisy inputs: puup beats midpoint and EAR on every metric, and its points
+# lie closer to the true surface than the noisy input's own (it denoises while it upsamples).
+NOISY_CLAIMS = (("midpoint", ("cd", "hd", "p2s_mean", "nuc")), ("EAR", ("cd", "hd", "p2s_mean", "nuc")), ("input", ("p2s_mean",)))
+CLAIM_NAMES = {"cd": "CD", "hd": "HD", "p2s_mean": "P2S mean"}
 
 
 @dataclass(frozen=True)
@@ -82,15 +94,28 @@ PROTOCOLS = (
 
 
 
-def protocol_samples(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, index: int, seed: int):
+def protocol_samples(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, index: int, seed: int, noise: float = 0.0):
     """``(input (n_in, 3), ground truth (n_gt, 3))`` float64 for one shape, drawn in that
-    order from ``default_rng([seed, index, protocol.key])``: the same with or without --shapes."""
+    order from ``default_rng([seed, index, protocol.key])``: the same with or without --shapes.
+
+    noise: sigma of Gaussian noise added to the input, as a fraction of the bounding-box
+    diagonal (drawn from ``default_rng([seed, index, protocol.key, NOISE_KEY])``, so the
+    clean input and the ground truth are those of the clean row)."""
     rng = np.random.default_rng([seed, index, protocol.key])
     if protocol.sampler == "poisson":
         inp = sample_poisson_disk(vertices, faces, protocol.n_in, rng=rng)
     else:
         inp = sample_surface_points(vertices, faces, protocol.n_in, rng=rng).points
-    return inp, sample_poisson_disk(vertices, faces, protocol.n_gt, rng=rng)
+    gt = sample_poisson_disk(vertices, faces, protocol.n_gt, rng=rng)
+    if noise > 0:
+        diagonal = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+        inp = inp + np.random.default_rng([seed, index, protocol.key, NOISE_KEY]).normal(0, noise * diagonal, inp.shape)
+    return inp, gt
+
+
+def floor_sample(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, index: int, seed: int, n_out: int) -> np.ndarray:
+    """The floor row: an independent Poisson-disk sampling of the true surface, ``(n_out, 3)``."""
+    return sample_poisson_disk(vertices, faces, n_out, rng=np.random.default_rng([seed, index, protocol.key, FLOOR_KEY]))
 
 
 # ----------------------------------------------------------------------------- methods
@@ -115,6 +140,7 @@ def make_methods(model, seed: int, *, int8_model=None) -> dict:
 
     return {
         "input": lambda points, n_out: points,
+        "floor": "floor",  # sampled from the mesh in run_protocol
         "midpoint": lambda points, n_out: baselines.midpoint_upsample(points, n_out, seed=seed),
         "poisson-resample": lambda points, n_out: baselines.poisson_resample(points, n_out, seed=seed),
         "EAR": run_ear if baselines.cgal_available() else None,
@@ -160,21 +186,26 @@ def _p_label(p: float) -> str:
     return f"{p * 100:g}%"
 
 
-def run_protocol(protocol: Protocol, shapes, methods: dict, *, n_disks: int, seed: int, log) -> dict:
-    """Every method on every shape of one protocol; returns the JSON-ready results."""
+def run_protocol(protocol: Protocol, shapes, methods: dict, *, n_disks: int, seed: int, log, noise: float = 0.0) -> dict:
+    """Every method on every shape of one protocol (inputs with ``noise``, see
+    protocol_samples); returns the JSON-ready results."""
     per_method: dict[str, list[dict]] = {m: [] for m in methods}
+    label = protocol.name + (f" {noise * 100:g}%" if noise else "")
     for index, path in shapes:
         mesh_file = read_mesh(path)
         vertices = normalise_mesh_vertices(mesh_file.vertices)
         mesh = (vertices, mesh_file.faces)
-        inp, gt = protocol_samples(vertices, mesh_file.faces, protocol, index, seed)
+        inp, gt = protocol_samples(vertices, mesh_file.faces, protocol, index, seed, noise)
         for name, method in methods.items():
             if method is None:
                 continue
             n_out = len(inp) if name == "input" else RATE * len(inp)
             t0 = time.perf_counter()
-            pred = method(inp, n_out)
-            seconds = time.perf_counter() - t0 if name != "input" else 0.0
+            if method == "floor":
+                pred = floor_sample(vertices, mesh_file.faces, protocol, index, seed, n_out)
+            else:
+                pred = method(inp, n_out)
+            seconds = time.perf_counter() - t0 if name not in ("input", "floor") else 0.0
             if pred.shape != (n_out, 3):
                 raise RuntimeError(f"{name} returned {pred.shape}, expected ({n_out}, 3)")
             t1 = time.perf_counter()
@@ -182,8 +213,9 @@ def run_protocol(protocol: Protocol, shapes, methods: dict, *, n_disks: int, see
             scored.update(name=path.stem, seconds=seconds)
             per_method[name].append(scored)
             scoring = time.perf_counter() - t1
-            log(f"{protocol.name} {path.stem:<12} {name:<17} {seconds:7.2f} s  (scored in {scoring:.1f} s)")
-    out = {"title": protocol.title, "n_in": protocol.n_in, "n_out": RATE * protocol.n_in, "n_gt": protocol.n_gt}
+            log(f"{label} {path.stem:<12} {name:<17} {seconds:7.2f} s  (scored in {scoring:.1f} s)")
+    title = protocol.title + (f", input noise {noise * 100:g} % of the bounding-box diagonal" if noise else ", clean input")
+    out = {"title": title, "noise": noise, "n_in": protocol.n_in, "n_out": RATE * protocol.n_in, "n_gt": protocol.n_gt}
     out["methods"] = {}
     for name, method in methods.items():
         if method is None:
@@ -209,7 +241,7 @@ def claims(result: dict) -> list[tuple[str, bool]]:
         return []
     ours = m["puup"]["pooled"]
     out = []
-    for other, keys in CLAIMS:
+    for other, keys in (NOISY_CLAIMS if result.get("noise") else CLAIMS):
         if "pooled" not in m.get(other, {}):
             continue
         theirs = m[other]["pooled"]
@@ -239,7 +271,7 @@ def markdown_table(result: dict) -> str:
     rows = {name: m["pooled"] for name, m in result["methods"].items() if "pooled" in m}
     best = {}
     for title, get, _ in cols[:-1]:
-        values = [get(r) for name, r in rows.items() if name != "input"]
+        values = [get(r) for name, r in rows.items() if name not in ("input", "floor")]
         best[title] = min(values) if values else None
     lines = ["| method | " + " | ".join(c[0] for c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for name, m in result["methods"].items():
@@ -250,9 +282,9 @@ def markdown_table(result: dict) -> str:
         for title, get, digits in cols:
             value = get(m["pooled"])
             text = f"{value:.{digits}f}"
-            is_best = name != "input" and best.get(title) is not None and value == best[title]
+            is_best = name not in ("input", "floor") and best.get(title) is not None and value == best[title]
             cells.append(f"**{text}**" if is_best else text)
-        label = f"{name} ({result['n_in']} pts, reference)" if name == "input" else name
+        label = {"input": f"input ({result['n_in']} pts, reference)", "floor": "floor (2nd sampling of the true surface)"}.get(name, name)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -266,7 +298,7 @@ def markdown_section(results: dict, config: dict) -> str:
         "",
         f"Reproduce: `{config['command']}` ({config['machine']}; {config['minutes']:.1f} min).",
         "",
-        f"Shapes: the {len(config['shapes'])} meshes of `meshes/val` ({shapes}), each centred on its bounding box and "
+        f"Shapes: the {len(config['shapes'])} meshes of `{config['meshes']}` ({shapes}), each centred on its bounding box and "
         "scaled so its farthest vertex is at distance 1 (`puup.sampling.normalise_mesh_vertices`). "
         f"Every method upsamples x{RATE} to exactly 4 N points. Inputs and ground truths are drawn with "
         f"`numpy.random.default_rng([{config['seed']}, shape index, protocol])` (A: 0, B: 1).",
@@ -316,7 +348,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     add = parser.add_argument
     add("--shapes", help="comma-separated mesh names (stems) to run, e.g. ball,knight; default: all")
-    add("--meshes", type=Path, default=MESH_DIR, help=f"folder of meshes (default {MESH_DIR})")
+    add("--split", choices=("train", "val", "test"), default="val",
+        help="mesh split of the shared data (default val); test only to report, never to choose a setting")
+    add("--meshes", type=Path, help="folder of meshes (overrides --split)")
+    add("--noise", default="", help="also run inputs with Gaussian noise of these sigmas (fractions of the "
+        "bounding-box diagonal, comma-separated), e.g. 0.005,0.01")
     add("--model", type=Path, help="puup model file (default: the bundled model)")
     add("--int8-model", type=Path, help="int8 copy for the 'puup int8' row (default: MODEL_int8.onnx beside --model)")
     add("--disks", type=int, default=defaults.NUC_DISKS, help=f"NUC disks per shape (default {defaults.NUC_DISKS})")
@@ -329,6 +365,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.disks < 1:
         parser.error(f"--disks must be >= 1, got {args.disks}")
+    try:
+        args.noise = [float(v) for v in args.noise.split(",") if v.strip()]
+    except ValueError:
+        parser.error(f"--noise must be comma-separated numbers, got {args.noise!r}")
+    if any(not (0 < v < 1) for v in args.noise):
+        parser.error(f"--noise levels must be in (0, 1), got {args.noise}")
+    if args.meshes is None:
+        args.meshes = SPLITS_DIR / args.split
     return args
 
 
@@ -369,11 +413,15 @@ def main(argv=None) -> int:
         log("EAR: the cgal package is not installed (pip install cgal); its rows are n/a")
     results = {}
     for protocol in protocols:
-        results[protocol.name] = run_protocol(protocol, shapes, methods, n_disks=args.disks, seed=args.seed, log=log)
+        for noise in [0.0, *args.noise]:
+            key = protocol.name + (f" {noise * 100:g}%" if noise else "")
+            results[key] = run_protocol(protocol, shapes, methods, n_disks=args.disks, seed=args.seed, log=log, noise=noise)
     minutes = (time.perf_counter() - t_start) / 60
     config = {
         "command": "python " + shlex.join([os.path.relpath(__file__, ROOT), *(sys.argv[1:] if argv is None else argv)]),
         "shapes": [p.stem for _, p in shapes],
+        "meshes": _shown_path(args.meshes),
+        "noise": args.noise,
         "seed": args.seed,
         "disks": args.disks,
         "model": _shown_path(model_path),

@@ -18,7 +18,11 @@ from __future__ import annotations
 import numpy as np
 
 from puup import defaults
+from puup._open3d import quiet_open3d
+from puup.checks import check_points
 from puup.geometry import knn_points, sample_farthest_points
+from puup.reconstruct import estimate_normals as estimate_unoriented_normals
+from puup.reconstruct import orient_normals
 
 # Neighbours each point is joined to by a midpoint: 6 gives 3.2-3.5 N distinct midpoints
 # (pairs are shared) on 2048 FPS or 5000 random points, so with the input the pool passes
@@ -56,18 +60,9 @@ EAR_EDGE_SENSITIVITY = 0.0
 EAR_RADIUS_SPACINGS = 2.0
 # Neighbours CGAL's compute_average_spacing uses inside EAR ("1 ring").
 EAR_SPACING_NEIGHBOURS = 6
-
-
-def _check_points(points, name: str = "points") -> np.ndarray:
-    if not isinstance(points, np.ndarray):
-        raise TypeError(f"{name} must be a numpy array, got {type(points).__name__}")
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
-    if len(points) < 4:
-        raise ValueError(f"{name} needs at least 4 points, got {len(points)}")
-    if not np.isfinite(points).all():
-        raise ValueError(f"{name} has non-finite coordinates")
-    return points.astype(np.float64, copy=False)
+# How every baseline takes its input: at least 4 finite points (a PCA normal needs 3
+# neighbours besides the point), as float64.
+_POINTS = {"min_points": 4, "dtype": np.float64, "finite": True}
 
 
 def _check_count(n_out, n_in: int) -> int:
@@ -111,7 +106,7 @@ def midpoint_upsample(points: np.ndarray, n_out: int, *, k: int = MIDPOINT_K, se
     drawn with ``seed``) then keeps ``n_out`` of them. points: ``(N, 3)`` float;
     returns ``(n_out, 3) float64``.
     """
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     n_out = _check_count(n_out, len(points))
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k < len(points):
         raise ValueError(f"k must be an int in [1, {len(points) - 1}], got {k!r}")
@@ -130,24 +125,17 @@ def midpoint_upsample(points: np.ndarray, n_out: int, *, k: int = MIDPOINT_K, se
 def estimate_normals(points: np.ndarray, *, k: int = NORMAL_K) -> np.ndarray:
     """Unit normals estimated from the points alone: ``(N, 3) float64``.
 
-    PCA over the ``k`` nearest neighbours (open3d ``estimate_normals``), oriented
-    consistently by propagation over the ``k``-neighbour tangent-plane graph
-    (``orient_normals_consistent_tangent_plane``), then all flipped if most point
-    towards the centroid (outward for closed shapes).
+    puup reconstruct's pipeline with the baselines' settings: PCA over the ``k`` nearest
+    neighbours at any distance (``puup.reconstruct.estimate_normals`` with
+    ``radius_spacings=None``), oriented consistently by propagation over the
+    ``k``-neighbour tangent-plane graph, then all flipped if most point towards the
+    centroid (``orient_normals(..., outward="majority")``; outward for closed shapes).
     """
-    from puup._open3d import import_open3d
-
-    o3d = import_open3d()
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 3 <= k < len(points):
         raise ValueError(f"k must be an int in [3, {len(points) - 1}], got {k!r}")
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=int(k)))
-    pcd.orient_normals_consistent_tangent_plane(int(k))
-    normals = np.asarray(pcd.normals, dtype=np.float64).copy()
-    if np.sum(np.einsum("ij,ij->i", normals, points - points.mean(axis=0)) < 0) > len(points) / 2:
-        normals = -normals
-    return normals
+    raw = estimate_unoriented_normals(points, k=int(k), radius_spacings=None)
+    return orient_normals(points, raw, k=int(k), outward="majority").normals
 
 
 # ----------------------------------------------------------------------------- Poisson
@@ -173,13 +161,13 @@ def poisson_resample(
     from puup._open3d import import_open3d
 
     o3d = import_open3d()
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     n_out = _check_count(n_out, len(points))
     if not 0.0 <= density_quantile < 1.0:
         raise ValueError(f"density_quantile must be in [0, 1), got {density_quantile!r}")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd.normals = o3d.utility.Vector3dVector(estimate_normals(points, k=normal_k))
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+    with quiet_open3d(o3d):
         mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=int(depth), n_threads=POISSON_THREADS
         )
@@ -233,7 +221,7 @@ def ear_upsample(
     from CGAL.CGAL_Point_set_3 import Point_set_3
     from CGAL.CGAL_Point_set_processing_3 import compute_average_spacing, edge_aware_upsample_point_set
 
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     n_out = _check_count(n_out, len(points))
     if not 0.0 <= sharpness_angle <= 90.0:
         raise ValueError(f"sharpness_angle must be in [0, 90] degrees, got {sharpness_angle!r}")

@@ -101,7 +101,7 @@ def normal_consistency(a: Mesh, b: Mesh, samples_a: metrics.SurfacePoints, sampl
     the other mesh, averaged over both directions. 1 = every normal agrees up to sign."""
 
     def one_way(src: Mesh, dst: Mesh, samples: metrics.SurfacePoints) -> float:
-        near = metrics.project_to_surface(samples.points, dst)
+        near = metrics.closest_points_on_mesh(samples.points, dst)
         cos = np.einsum("ij,ij->i", face_normals(src)[samples.faces], face_normals(dst)[near.faces])
         return float(np.mean(np.abs(cos)))
 

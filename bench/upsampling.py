@@ -285,7 +285,7 @@ def markdown_section(results: dict, config: dict) -> str:
         f"- **puup**: `upsample_points(points, Model('{config['model']}'), rate=4)` "
         f"(sha256 {config['model_sha256'][:12]}; onnxruntime threads: {config['threads'] or 'default'}): the network, "
         f"then the refinement `puup upsample` runs by default: {defaults.SPREAD_ITERS} iterations of spreading "
-        "(`puup.geometry.spread_points`), the surface projection (`project_to_surface`) and the clamp to the input's "
+        "(`puup.refine.spread_points`), the surface projection (`project_to_surface`) and the clamp to the input's "
         "extent (`clamp_to_inputs`).",
         "- **puup no-spread**: the same without the spreading (`spread=0`, `--spread 0`): projection and clamp only.",
         "- **puup no-refine**: the network alone (`refine=False`, `--no-refine`).",

@@ -1,22 +1,25 @@
-"""Import open3d on machines without the system libusb.
+"""Import open3d on machines without the system libusb, and keep it quiet.
 
 open3d's wheel links ``libusb-1.0.so.0``; the ``libusb-package`` dependency ships that
 library, and loading it globally first lets the dynamic linker resolve it.
+
+open3d prints its warnings to stdout, which carries puup's results; puup reports
+failures itself. `import_open3d` sets open3d to print errors only, and `quiet_open3d`
+keeps it so around a call whatever the level was set to since. This module is the one
+place that sets open3d's verbosity.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 
 
 @functools.cache
 def import_open3d():
-    """Return the open3d module, preloading libusb from ``libusb-package`` if present.
-
-    open3d prints its warnings to stdout, which carries puup's results; puup reports
-    failures itself, so open3d is set to print errors only.
-    """
+    """Return the open3d module, preloading libusb from ``libusb-package`` if present;
+    open3d is set to print errors only."""
     try:
         import open3d
 
@@ -38,3 +41,10 @@ def import_open3d():
 def _quiet(o3d):
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     return o3d
+
+
+@contextlib.contextmanager
+def quiet_open3d(o3d):
+    """Within the block open3d prints errors only; the level before it is restored after."""
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        yield

@@ -13,7 +13,7 @@ PATCH_OVERLAP = 2.0
 # Fewest finite points `puup upsample` accepts: below this a patch has no surface to
 # learn from and unit-sphere normalisation is ill-defined.
 MIN_POINTS = 16
-# Surface projection after each pass (geometry.project_to_surface): input neighbours of each new point that
+# Surface projection after each pass (refine.project_to_surface): input neighbours of each new point that
 # the local quadric is fitted to. On meshes/val, 8-16 all halve the point-to-surface distance; 10 balances
 # protocol A (fewer is better: less smoothing of sharp parts) and B (more is better: random inputs are noisier).
 REFINE_NEIGHBOURS = 10
@@ -29,7 +29,7 @@ REFINE_MAX_RESIDUAL = 0.2
 # New points projected per chunk (one chunk per core at a time): ~40 MB of working arrays each; 65,536 cost
 # 100-200 MB more peak RSS on the scans and was no faster.
 REFINE_CHUNK = 16384
-# Spreading between two projections (geometry.spread_points): iterations of the spring step that pushes apart new
+# Spreading between two projections (refine.spread_points): iterations of the spring step that pushes apart new
 # points closer than the target spacing. The network leaves clumps (on the ball mesh the 10th percentile of
 # nearest-neighbour distances is 0.3 x an even sampling's), and the holes beside them cost Chamfer distance.
 # Tuned on 11 train meshes (every 4th, 2048 -> 8192, v2 model), not on the benchmark's val meshes: CD x1e-3 with
@@ -50,7 +50,7 @@ SPREAD_NEIGHBOURS = 6
 # Input neighbours the local input density is measured over (k / (pi r_k^2)).
 SPREAD_DENSITY_NEIGHBOURS = 10
 # Input neighbours that define the region a new point may occupy around its nearest input point
-# (geometry.clamp_to_inputs): it may not lie further out, in any direction, than one of them.
+# (refine.clamp_to_inputs): it may not lie further out, in any direction, than one of them.
 CLAMP_NEIGHBOURS = 8
 # Patches per onnxruntime call: measured best on 2 cores (see docs/benchmarks.md).
 BATCH_SIZE = 8

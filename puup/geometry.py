@@ -1,62 +1,73 @@
 """Pure geometric functions on point sets: FPS, kNN, unit-sphere normalisation.
 
 Points are ``(N, 3)`` arrays; float64 unless a docstring says otherwise. Indices are
-int64. Distances are Euclidean (not squared) unless stated.
+int64. Distances are Euclidean (not squared) unless stated. Two unit spheres are in use,
+each defined once here: about the centroid (`centroid_unit_sphere`: patches, PU-GAN's
+point clouds) and about the bounding-box centre (`bbox_unit_sphere`: whole meshes).
 """
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import numpy as np
 
 from puup import defaults
+from puup.checks import check_points, check_shape
 
 # Below this many candidates the exact O(N*M) FPS is cheap enough and bucket FPS
 # cannot build its tree (it needs 2**h <= N).
 EXACT_FPS_MAX_POINTS = 4096
 
 
-def _check_points(points: np.ndarray, name: str = "points") -> None:
-    if not isinstance(points, np.ndarray) or points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {getattr(points, 'shape', type(points))}")
-
-
-def sample_farthest_points(points: np.ndarray, k: int, *, start: int = 0, exact: bool | None = None) -> np.ndarray:
+def sample_farthest_points(
+    points: np.ndarray,
+    k: int,
+    *,
+    start: int = 0,
+    exact: bool | None = None,
+    bucket_height: int | None = None,
+    centre: bool = True,
+) -> np.ndarray:
     """Farthest point sampling: indices of `k` points, each farthest from those before.
 
-    points: (N, 3) float; coordinates are centred and cast to float32 for the search (the
-    choice of points, not their values, is returned). start: index of the first point.
+    points: (N, 3) float; coordinates are cast to float32 for the search (the choice of
+    points, not their values, is returned). start: index of the first point.
     exact: True runs the exact O(N*k) algorithm (returns points in FPS order, so every
     prefix is an FPS set); False uses fpsample's bucket FPS (QuickFPS, O(N log N) in
-    practice, an unordered set); None picks exact for N <= EXACT_FPS_MAX_POINTS.
+    practice, an unordered set); None picks exact for N <= EXACT_FPS_MAX_POINTS, and for
+    k == N returns every index in order without a search.
+    bucket_height: the bucket FPS tree height (2**h <= N); None takes
+    min(defaults.FPS_BUCKET_HEIGHT, floor(log2 N)).
+    centre: subtract the mean before the float32 cast, so georeferenced coordinates keep
+    their precision; False casts the coordinates as they are (training's patches, already
+    in the unit sphere, keep the points they were built with).
     Returns idx: (k,) int64, distinct, into points. Deterministic for a given input.
     """
     import fpsample
 
-    _check_points(points)
+    check_points(points)
     n = len(points)
     if not 1 <= k <= n:
         raise ValueError(f"k must be in [1, {n}], got {k}")
     if not 0 <= start < n:
         raise ValueError(f"start must be in [0, {n}), got {start}")
-    if k == n and exact is not True:
+    if k == n and exact is None:
         return np.arange(n, dtype=np.int64)
-    pts = np.ascontiguousarray(points - points.mean(0), dtype=np.float32)
+    pts = np.ascontiguousarray(points - points.mean(0) if centre else points, dtype=np.float32)
     if exact is None:
         exact = n <= EXACT_FPS_MAX_POINTS
     if exact:
         idx = fpsample.fps_sampling(pts, k, start_idx=start)
     else:
-        h = int(min(defaults.FPS_BUCKET_HEIGHT, np.floor(np.log2(n))))
+        h = bucket_height if bucket_height is not None else int(min(defaults.FPS_BUCKET_HEIGHT, np.floor(np.log2(n))))
         idx = fpsample.bucket_fps_kdline_sampling(pts, k, h=h, start_idx=start)
     return idx.astype(np.int64)
 
 
 def sample_farthest_points_naive(points: np.ndarray, k: int, *, start: int = 0) -> np.ndarray:
     """Reference FPS: plain numpy loop, O(N*k), ties broken by the lowest index."""
-    _check_points(points)
+    check_points(points)
     idx = np.empty(k, np.int64)
     idx[0] = start
     d = np.linalg.norm(points - points[start], axis=1)
@@ -81,8 +92,8 @@ def knn_points(points: np.ndarray, queries: np.ndarray, k: int, *, workers: int 
     """
     from scipy.spatial import cKDTree
 
-    _check_points(points)
-    _check_points(queries, "queries")
+    check_points(points)
+    check_points(queries, name="queries")
     if not 1 <= k <= len(points):
         raise ValueError(f"k must be in [1, {len(points)}], got {k}")
     if tree is not None and tree.n != len(points):
@@ -93,351 +104,69 @@ def knn_points(points: np.ndarray, queries: np.ndarray, k: int, *, workers: int 
     return KNN(d, i.astype(np.int64))
 
 
+# ----------------------------------------------------------------------------- unit spheres
+
+
+class UnitSphere(NamedTuple):
+    """A similarity taking a shape into the unit sphere: ``x' = (x - centre) / radius``.
+
+    ``centre (..., 3) float64`` and ``radius (...)`` float64 (a float for one shape),
+    in the shape's units; leading axes hold one sphere per shape of a batch.
+    """
+
+    centre: np.ndarray
+    radius: float | np.ndarray
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """``points (..., M, 3)`` -> ``(..., M, 3) float64`` in the sphere."""
+        return (points - np.asarray(self.centre)[..., None, :]) / np.asarray(self.radius)[..., None, None]
+
+
+def centroid_unit_sphere(points: np.ndarray) -> UnitSphere:
+    """The sphere about the centroid of ``points (..., N, 3)`` float64 through its farthest point.
+
+    PU-GAN/PU-GCN's ``normalize_point_cloud`` and the normalisation of every patch the
+    network sees. Returns UnitSphere(``centre (..., 3)``, ``radius (...)``); a radius of 0
+    (all points at one location) is left to the caller to refuse.
+    """
+    centre = points.mean(axis=-2)
+    radius = np.linalg.norm(points - centre[..., None, :], axis=-1).max(axis=-1)
+    return UnitSphere(centre, radius)
+
+
+def bbox_unit_sphere(points: np.ndarray) -> UnitSphere:
+    """The sphere about the bounding-box centre of ``points (N, 3)`` float64 through its farthest point.
+
+    How whole meshes are brought into the unit sphere (training meshes, benchmark shapes).
+    Returns UnitSphere(``centre (3,)``, ``radius`` float); a radius of 0 is left to the caller.
+    """
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2
+    return UnitSphere(centre, float(np.linalg.norm(points - centre, axis=1).max()))
+
+
 class Normalised(NamedTuple):
-    """Patches in the unit sphere: ``points (B, P, 3) float32``, ``centers (B, 3)`` and
-    ``scales (B,)`` float64 such that original = points * scale + center."""
+    """Patches in the unit sphere: ``points (B, P, 3) float32``, ``centres (B, 3)`` and
+    ``scales (B,)`` float64 such that original = points * scale + centre."""
 
     points: np.ndarray
-    centers: np.ndarray
+    centres: np.ndarray
     scales: np.ndarray
 
 
 def normalise_patches(patches: np.ndarray) -> Normalised:
     """Centre each patch on its centroid and scale its farthest point to distance 1.
 
-    patches: (B, P, 3) float64 in input units. The subtraction happens in float64, so
-    georeferenced coordinates keep their precision; the result is cast to float32.
-    Raises ValueError for a patch whose points all coincide.
+    patches: (B, P, 3) float64 in input units (`centroid_unit_sphere` of each). The
+    subtraction happens in float64, so georeferenced coordinates keep their precision; the
+    result is cast to float32. Raises ValueError for a patch whose points all coincide.
     """
-    if patches.ndim != 3 or patches.shape[2] != 3:
-        raise ValueError(f"patches must have shape (B, P, 3), got {patches.shape}")
-    centers = patches.mean(axis=1)
-    rel = patches - centers[:, None]
-    scales = np.linalg.norm(rel, axis=2).max(axis=1)
-    if (scales <= defaults.MIN_PATCH_RADIUS).any():
+    check_shape(patches, ("B", "P", 3), name="patches")
+    sphere = centroid_unit_sphere(patches)
+    if (sphere.radius <= defaults.MIN_PATCH_RADIUS).any():
         raise ValueError("a patch has all its points at one location; remove duplicate points")
-    return Normalised((rel / scales[:, None, None]).astype(np.float32), centers, scales)
+    return Normalised(sphere.apply(patches).astype(np.float32), sphere.centre, sphere.radius)
 
 
-def denormalise_patches(points: np.ndarray, centers: np.ndarray, scales: np.ndarray) -> np.ndarray:
+def denormalise_patches(points: np.ndarray, centres: np.ndarray, scales: np.ndarray) -> np.ndarray:
     """Inverse of `normalise_patches`: (B, M, 3) float32 -> (B, M, 3) float64 input units."""
-    return points.astype(np.float64) * scales[:, None, None] + centers[:, None]
-
-
-def _normal_frames(cov: np.ndarray) -> np.ndarray:
-    """Orthonormal frames (M, 3, 3) whose first column is the eigenvector of the smallest
-    eigenvalue of each symmetric cov (M, 3, 3) (the PCA normal), the other two any tangent
-    pair. The eigenvalue is closed-form (trigonometric solution of the cubic); the vector is
-    the largest cross product of two rows of cov - lambda I. 3-4x faster than
-    numpy.linalg.eigh here; rows where that cross product vanishes (a repeated smallest
-    eigenvalue: collinear or coincident neighbours) fall back to eigh."""
-    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
-    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
-    q = (a00 + a11 + a22) / 3
-    p = np.sqrt(((a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2 * (a01**2 + a02**2 + a12**2)) / 6)
-    ps = np.where(p > 0, p, 1.0)
-    b00, b11, b22, b01, b02, b12 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps, a01 / ps, a02 / ps, a12 / ps
-    half_det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)) / 2
-    lam = q + 2 * p * np.cos(np.arccos(np.clip(half_det, -1.0, 1.0)) / 3 + 2 * np.pi / 3)
-    shifted = cov - lam[:, None, None] * np.eye(3)
-    crosses = np.stack([np.cross(shifted[:, 0], shifted[:, 1]), np.cross(shifted[:, 0], shifted[:, 2]),
-                        np.cross(shifted[:, 1], shifted[:, 2])], axis=1)  # (M, 3 pairs, 3)
-    size = np.linalg.norm(crosses, axis=2)
-    best = np.argmax(size, axis=1)
-    rows = np.arange(len(cov))
-    normal = crosses[rows, best] / np.where(size[rows, best] > 0, size[rows, best], 1.0)[:, None]
-    scale = np.maximum(np.abs(cov).reshape(len(cov), -1).max(axis=1), defaults.MIN_PATCH_RADIUS)
-    weak = size[rows, best] <= 1e-6 * scale**2
-    if weak.any():
-        normal[weak] = np.linalg.eigh(cov[weak])[1][:, :, 0]
-    helper = np.eye(3)[np.argmin(np.abs(normal), axis=1)]  # the axis least along the normal
-    t1 = np.cross(normal, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return np.stack([normal, t1, np.cross(normal, t1)], axis=2)
-
-
-def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float, max_residual: float) -> np.ndarray:
-    """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k).
-
-    Weighted sums are batched matrix products of sqrt(w)-scaled rows (numpy's matmul is
-    3-4x faster here than the equivalent three-operand einsum)."""
-    h = np.maximum(d[:, -1:], defaults.MIN_PATCH_RADIUS)
-    w = np.exp(-2.0 * (d / h) ** 2)
-    w /= w.sum(axis=1, keepdims=True)
-    sw = np.sqrt(w)[:, :, None]  # (M, k, 1)
-    centre = np.matmul(w[:, None, :], nb)[:, 0]
-    rel = (nb - centre[:, None]) / h[:, :, None]  # in units of h, so every fit below is O(1)
-    rel_w = rel * sw
-    vecs = _normal_frames(np.matmul(rel_w.transpose(0, 2, 1), rel_w))  # columns: normal, two tangents
-    local = np.matmul(rel, vecs)  # (M, k, 3): along the normal, then the tangents (the quadric basis
-    # spans the same functions in any tangent frame, so the fit does not depend on their choice)
-    z, y, x = local[..., 0], local[..., 1], local[..., 2]
-    basis = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1) * sw  # (M, k, 6), weighted rows
-    basis_t = basis.transpose(0, 2, 1)
-    ata = np.matmul(basis_t, basis)
-    ata += np.eye(6) * 1e-9  # ridge: a collinear neighbourhood stays solvable (coordinates are O(1) here)
-    zw = z[..., None] * sw
-    coef = np.linalg.solve(ata, np.matmul(basis_t, zw))
-    residual = np.sqrt(((np.matmul(basis, coef) - zw)[..., 0] ** 2).sum(axis=1))  # weighted RMS, units of h
-    coef = coef[..., 0]
-    qz, qy, qx = np.matmul(((q - centre) / h)[:, None, :], vecs)[:, 0].T
-    height = coef[:, 0] * qx * qx + coef[:, 1] * qx * qy + coef[:, 2] * qy * qy + coef[:, 3] * qx + coef[:, 4] * qy + coef[:, 5]
-    limit = max_move * d[:, 0]
-    move = np.where(residual > max_residual, 0.0, np.clip((height - qz) * h[:, 0], -limit, limit))
-    return q + move[:, None] * vecs[:, :, 0]
-
-
-def _run_in_chunks(work, n: int, chunk: int, workers: int) -> None:
-    """Call ``work(lo)`` for lo = 0, chunk, 2 chunk, ... < n on ``workers`` threads (-1: one
-    per core). numpy and the k-d tree release the GIL; chunks must write disjoint rows, so
-    the result does not depend on ``chunk`` or ``workers``."""
-    starts = range(0, n, chunk)
-    threads = (os.cpu_count() or 1) if workers == -1 else max(1, workers)
-    if threads == 1 or len(starts) <= 1:
-        for lo in starts:
-            work(lo)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(work, starts))
-
-
-def project_to_surface(
-    queries: np.ndarray,
-    points: np.ndarray,
-    *,
-    k: int = defaults.REFINE_NEIGHBOURS,
-    max_move: float = defaults.REFINE_MAX_MOVE,
-    max_residual: float = defaults.REFINE_MAX_RESIDUAL,
-    chunk: int = defaults.REFINE_CHUNK,
-    workers: int = -1,
-) -> np.ndarray:
-    """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
-
-    Moving least squares of degree 2 (Levin; Alexa et al. 2003, point set surfaces): the
-    neighbours, weighted by ``exp(-2 (d / d_k)^2)`` (d_k: distance of the k-th), give a
-    weighted centroid and PCA frame; a height field ``z = f(x, y)`` of degree 2 is fitted
-    in that frame by weighted least squares, and the query moves along the frame's normal
-    onto it, by at most ``max_move`` times its distance to the nearest point. A query whose
-    fit leaves a weighted RMS residual over ``max_residual`` (in units of d_k) stays where it
-    is: the neighbours are not one smooth sheet (the two sides of a thin part, a crease).
-    queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
-    float64, N >= k, the surface samples they came from. Chunks of ``chunk`` queries run
-    on ``workers`` threads (-1: one per core). Returns (M, 3) float64; the result does not
-    depend on ``chunk`` or ``workers``.
-    """
-    _check_points(queries, "queries")
-    _check_points(points)
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 6 <= k <= len(points):
-        raise ValueError(f"k must be an int in [6, {len(points)}] (a quadric has 6 coefficients), got {k!r}")
-    if not max_move >= 0:
-        raise ValueError(f"max_move must be >= 0, got {max_move!r}")
-    if not max_residual >= 0:
-        raise ValueError(f"max_residual must be >= 0, got {max_residual!r}")
-    if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk!r}")
-    from scipy.spatial import cKDTree  # heavy import, only here
-
-    tree = cKDTree(points)
-    out = np.empty(queries.shape, np.float64)
-
-    def project_chunk(lo: int) -> None:
-        q = np.asarray(queries[lo : lo + chunk], np.float64)
-        d, i = tree.query(q, k=int(k), workers=1)
-        out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move, max_residual)
-
-    _run_in_chunks(project_chunk, len(queries), chunk, workers)
-    return out
-
-
-def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.REFINE_NEIGHBOURS,
-                             max_move: float = defaults.REFINE_MAX_MOVE,
-                             max_residual: float = defaults.REFINE_MAX_RESIDUAL) -> np.ndarray:
-    """Reference for project_to_surface: one query at a time, brute-force neighbours,
-    numpy.linalg.lstsq on sqrt-weighted rows."""
-    out = np.empty(queries.shape, np.float64)
-    for m, q in enumerate(np.asarray(queries, np.float64)):
-        dist = np.linalg.norm(points - q, axis=1)
-        idx = np.argsort(dist, kind="stable")[:k]
-        nb, d = points[idx], dist[idx]
-        h = max(d[-1], defaults.MIN_PATCH_RADIUS)
-        w = np.exp(-2.0 * (d / h) ** 2)
-        w /= w.sum()
-        centre = w @ nb
-        _, vecs = np.linalg.eigh((w[:, None] * (nb - centre)).T @ (nb - centre))
-        normal, minor, major = vecs[:, 0], vecs[:, 1], vecs[:, 2]
-        x, y, z = (nb - centre) @ major, (nb - centre) @ minor, (nb - centre) @ normal
-        basis = np.column_stack([x * x, x * y, y * y, x, y, np.ones(k)])
-        coef = np.linalg.lstsq(basis * np.sqrt(w)[:, None], z * np.sqrt(w), rcond=None)[0]
-        if np.sqrt(w @ (basis @ coef - z) ** 2) / h > max_residual:
-            out[m] = q
-            continue
-        qx, qy, qz = (q - centre) @ major, (q - centre) @ minor, (q - centre) @ normal
-        height = coef @ [qx * qx, qx * qy, qy * qy, qx, qy, 1.0]
-        out[m] = q + np.clip(height - qz, -max_move * d[0], max_move * d[0]) * normal
-    return out
-
-
-def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int, workers: int = -1) -> np.ndarray:
-    """Target spacing (M,) float64 of `rate` x the input density around each query.
-
-    The density of the input points near query m is ``k / (pi r_k^2)`` at its nearest
-    input point (r_k: that point's distance to its k-th neighbour); the output has `rate`
-    times as many points, so the target is ``spacing / sqrt(rate * density)``.
-    """
-    r_k = tree.query(points, k=k + 1, workers=workers)[0][:, -1]
-    density = k / (np.pi * np.maximum(r_k, defaults.MIN_PATCH_RADIUS) ** 2)
-    nearest = tree.query(queries, k=1, workers=workers)[1]
-    return spacing / np.sqrt(rate * density[nearest])
-
-
-def _spring_step(queries: np.ndarray, neighbours: np.ndarray, target: np.ndarray, d: np.ndarray, step: float) -> np.ndarray:
-    """One spreading step for M points: queries (M, 3), their neighbours (M, k, 3) at
-    distances d (M, k), targets (M,). Each point moves away from every neighbour nearer than
-    its target by `step` x half the shortfall (the neighbour moves the other half on its own turn)."""
-    diff = queries[:, None, :] - neighbours
-    push = np.clip(target[:, None] - d, 0.0, None) / np.maximum(d, defaults.MIN_PATCH_RADIUS)
-    return queries + step * 0.5 * (diff * push[..., None]).sum(axis=1)
-
-
-def spread_points(
-    queries: np.ndarray,
-    points: np.ndarray,
-    *,
-    rate: float,
-    iters: int = defaults.SPREAD_ITERS,
-    step: float = defaults.SPREAD_STEP,
-    spacing: float = defaults.SPREAD_SPACING,
-    k: int = defaults.SPREAD_NEIGHBOURS,
-    density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS,
-    refresh: int = defaults.SPREAD_REFRESH,
-    chunk: int = defaults.REFINE_CHUNK,
-    workers: int = -1,
-) -> np.ndarray:
-    """Push apart new points that sit closer together than an even sampling would.
-
-    queries: (M, 3) float64 new points (the network's outputs, projected), points: (N, 3) float64 the
-    input they came from, with M ~ rate * N. Each point's target spacing is
-    ``spacing / sqrt(rate * density)`` (`_local_spacing`, fixed from the start); each of
-    `iters` iterations moves every point away from those of its `k` nearest other new
-    points that are nearer than its target, in proportion to the shortfall (`_spring_step`);
-    the neighbour lists are rebuilt every `refresh` iterations (distances every iteration).
-    The moves are not constrained to the surface: project_to_surface afterwards. Chunks
-    of `chunk` points run on `workers` threads; the result depends on neither. Returns
-    (M, 3) float64; iters 0 returns a copy.
-    """
-    _check_points(queries, "queries")
-    _check_points(points)
-    if not (rate > 0 and step > 0 and spacing > 0):
-        raise ValueError(f"rate, step and spacing must be > 0, got {rate!r}, {step!r}, {spacing!r}")
-    if iters < 0 or chunk < 1 or refresh < 1:
-        raise ValueError(f"iters must be >= 0, chunk and refresh >= 1, got {iters!r}, {chunk!r}, {refresh!r}")
-    if not 1 <= k < len(queries) or not 1 <= density_k < len(points):
-        raise ValueError(f"k must be in [1, {len(queries) - 1}] and density_k in [1, {len(points) - 1}], got {k!r}, {density_k!r}")
-    from scipy.spatial import cKDTree
-
-    out = np.array(queries, np.float64)
-    if iters == 0:
-        return out
-    target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k, workers=workers)
-    idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
-    for it in range(iters):
-        new = np.empty_like(out)
-        tree = cKDTree(out) if it % refresh == 0 else None
-
-        def step_chunk(lo: int) -> None:
-            q = out[lo : lo + chunk]
-            if tree is not None:
-                idx[lo : lo + chunk] = tree.query(q, k=k + 1, workers=1)[1][:, 1:]
-            neighbours = out[idx[lo : lo + chunk]]
-            d = np.sqrt(((q[:, None, :] - neighbours) ** 2).sum(axis=2))
-            new[lo : lo + chunk] = _spring_step(q, neighbours, target[lo : lo + chunk], d, step)
-
-        _run_in_chunks(step_chunk, len(out), chunk, workers)
-        out = new
-    return out
-
-
-def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float, iters: int = defaults.SPREAD_ITERS,
-                        step: float = defaults.SPREAD_STEP, spacing: float = defaults.SPREAD_SPACING,
-                        k: int = defaults.SPREAD_NEIGHBOURS, density_k: int = defaults.SPREAD_DENSITY_NEIGHBOURS,
-                        refresh: int = defaults.SPREAD_REFRESH) -> np.ndarray:
-    """Reference for spread_points: dense distance matrices, one point at a time."""
-    pts = np.asarray(points, np.float64)
-    out = np.array(queries, np.float64)
-    dp = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-    r_k = np.sort(dp, axis=1)[:, density_k]
-    density = density_k / (np.pi * r_k**2)
-    nearest = np.argmin(np.linalg.norm(out[:, None] - pts[None], axis=-1), axis=1)
-    target = spacing / np.sqrt(rate * density[nearest])
-    lists: list = [None] * len(out)
-    for it in range(iters):
-        new = out.copy()
-        for m in range(len(out)):
-            dist = np.linalg.norm(out - out[m], axis=1)
-            dist[m] = np.inf
-            if it % refresh == 0:
-                lists[m] = np.argsort(dist, kind="stable")[:k]
-            for j in lists[m]:
-                if dist[j] < target[m]:
-                    new[m] += step * 0.5 * (target[m] - dist[j]) * (out[m] - out[j]) / dist[j]
-        out = new
-    return out
-
-
-def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS,
-                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> np.ndarray:
-    """Keep each new point inside the region its nearest input point's neighbours span.
-
-    queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
-    nearest input p and p's `k` nearest other inputs n_j, q may lie along u = (q - p) / |q - p|
-    no further from p than ``max_j (n_j - p) . u`` (at least 0): inside a surface every
-    direction has a neighbour and nothing changes; past a tip, an open edge or a scan's rim
-    (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
-    Chunks of `chunk` queries run on `workers` threads; the result depends on neither.
-    Returns (M, 3) float64.
-    """
-    _check_points(queries, "queries")
-    _check_points(points)
-    if not 1 <= k < len(points) or chunk < 1:
-        raise ValueError(f"k must be in [1, {len(points) - 1}] and chunk >= 1, got {k!r}, {chunk!r}")
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(points)
-    around = tree.query(points, k=k + 1, workers=workers)[1][:, 1:]
-    out = np.empty(queries.shape, np.float64)
-
-    def clamp_chunk(lo: int) -> None:
-        q = np.asarray(queries[lo : lo + chunk], np.float64)
-        nearest = tree.query(q, k=1, workers=1)[1]
-        base = points[nearest]
-        offset = q - base
-        dist = np.linalg.norm(offset, axis=1)
-        u = offset / np.maximum(dist, defaults.MIN_PATCH_RADIUS)[:, None]
-        reach = np.einsum("mkc,mc->mk", points[around[nearest]] - base[:, None], u).max(axis=1)
-        limit = np.clip(reach, 0.0, None)
-        scale = np.where(dist > limit, limit / np.maximum(dist, defaults.MIN_PATCH_RADIUS), 1.0)
-        out[lo : lo + chunk] = base + offset * scale[:, None]
-
-    _run_in_chunks(clamp_chunk, len(queries), chunk, workers)
-    return out
-
-
-def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS) -> np.ndarray:
-    """Reference for clamp_to_inputs: brute-force neighbours, one query at a time."""
-    pts = np.asarray(points, np.float64)
-    out = np.empty(queries.shape, np.float64)
-    for m, q in enumerate(np.asarray(queries, np.float64)):
-        p = int(np.argmin(np.linalg.norm(pts - q, axis=1)))
-        dist_p = np.linalg.norm(pts - pts[p], axis=1)
-        dist_p[p] = np.inf
-        around = np.argsort(dist_p, kind="stable")[:k]
-        offset = q - pts[p]
-        dist = np.linalg.norm(offset)
-        if dist == 0:
-            out[m] = q
-            continue
-        limit = max(0.0, float(((pts[around] - pts[p]) @ (offset / dist)).max()))
-        out[m] = pts[p] + offset * min(1.0, limit / dist)
-    return out
+    return points.astype(np.float64) * scales[:, None, None] + centres[:, None]

@@ -29,10 +29,14 @@ from typing import Callable, Literal, NamedTuple, Sequence
 import numpy as np
 
 from puup import defaults
+from puup.checks import check_mesh, check_points
 from puup.errors import InputError, PuupError
+from puup.geometry import UnitSphere, centroid_unit_sphere
 
 Normalise = Literal["each", "reference", "none"]
 DiskMetric = Literal["geodesic", "euclidean"]
+# How every metric takes a point set: at least one point, finite, as float64.
+_POINTS = {"min_points": 1, "dtype": np.float64, "finite": True}
 
 
 # ----------------------------------------------------------------------------- meshes
@@ -46,47 +50,18 @@ class SurfacePoints(NamedTuple):
     faces: np.ndarray
 
 
-def _check_points(points, name: str, *, allow_empty: bool = False) -> np.ndarray:
-    """Return ``points`` as a (N, 3) float64 array, or raise ValueError naming ``name``."""
-    if not isinstance(points, np.ndarray):
-        raise TypeError(f"{name} must be a numpy array, got {type(points).__name__}")
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
-    if len(points) == 0 and not allow_empty:
-        raise ValueError(f"{name} is empty: give at least one point")
-    if not np.issubdtype(points.dtype, np.floating) and not np.issubdtype(points.dtype, np.integer):
-        raise TypeError(f"{name} must be a float array, got dtype {points.dtype}")
-    points = points.astype(np.float64, copy=False)
-    if not np.isfinite(points).all():
-        raise ValueError(f"{name} has {int((~np.isfinite(points)).any(axis=1).sum())} non-finite points")
-    return points
-
-
-def _check_mesh(mesh) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(vertices (V, 3) float64, faces (F, 3) int64)`` of a Mesh, or raise ValueError."""
+def _unpack_mesh(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (V, 3) float64, faces (F, 3) int64)`` of a puup.io.Mesh, checked by check_mesh."""
     try:
         vertices, faces = mesh
     except (TypeError, ValueError):
         raise TypeError(f"mesh must be a puup.io.Mesh (vertices, faces), got {type(mesh).__name__}") from None
-    vertices = np.asarray(vertices)
-    faces = np.asarray(faces)
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"mesh vertices must have shape (V, 3), got {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-        raise ValueError(f"mesh faces must have shape (F, 3) with F >= 1, got {faces.shape}: the mesh has no faces")
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise TypeError(f"mesh faces must be integer indices, got dtype {faces.dtype}")
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise ValueError(f"mesh faces index vertices 0..{len(vertices) - 1}, got {faces.min()}..{faces.max()}")
-    vertices = vertices.astype(np.float64, copy=False)
-    if not np.isfinite(vertices).all():
-        raise ValueError("mesh vertices must be finite")
-    return vertices, faces.astype(np.int64, copy=False)
+    return check_mesh(vertices, faces, name="mesh", finite=True)
 
 
 def face_areas(mesh) -> np.ndarray:
     """Area of each triangle: ``(F,) float64`` in squared mesh units."""
-    v, f = _check_mesh(mesh)
+    v, f = _unpack_mesh(mesh)
     return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
 
 
@@ -98,7 +73,7 @@ def sample_surface(mesh, n: int, *, seed: int | np.random.Generator = defaults.S
     """
     from puup.sampling import sample_surface_points
 
-    v, f = _check_mesh(mesh)
+    v, f = _unpack_mesh(mesh)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative int, got {n!r}")
     if not face_areas((v, f)).sum() > 0:
@@ -128,22 +103,22 @@ def point_to_surface(points: np.ndarray, mesh) -> np.ndarray:
     ``RaycastingScene.compute_distance``, returned as float64).
     Returns ``(N,) float64`` distances in mesh units, not squared.
     """
-    points = _check_points(points, "points")
-    v, f = _check_mesh(mesh)
+    points = check_points(points, name="points", **_POINTS)
+    v, f = _unpack_mesh(mesh)
     o3d, scene = _raycasting_scene(v, f)
     query = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
     return scene.compute_distance(query).numpy().astype(np.float64)
 
 
-def project_to_surface(points: np.ndarray, mesh) -> SurfacePoints:
+def closest_points_on_mesh(points: np.ndarray, mesh) -> SurfacePoints:
     """Nearest surface point of each point, and the triangle it lies in.
 
     points: ``(N, 3)`` float array. Returns SurfacePoints: the closest points
     ``(N, 3) float64`` (rebuilt in float64 from open3d's triangle ids and barycentric
     coordinates) and their triangles ``(N,) int64``.
     """
-    points = _check_points(points, "points")
-    v, f = _check_mesh(mesh)
+    points = check_points(points, name="points", **_POINTS)
+    v, f = _unpack_mesh(mesh)
     o3d, scene = _raycasting_scene(v, f)
     hit = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
     face = hit["primitive_ids"].numpy().astype(np.int64)
@@ -154,27 +129,14 @@ def project_to_surface(points: np.ndarray, mesh) -> SurfacePoints:
     return SurfacePoints(on, face)
 
 
-class UnitSphere(NamedTuple):
-    """A similarity taking a shape into the unit sphere: ``x' = (x - centre) / radius``.
-
-    ``centre (3,) float64``, ``radius`` float (same units as the shape).
-    """
-
-    centre: np.ndarray
-    radius: float
-
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        return (points - self.centre) / self.radius
-
-
 def unit_sphere_of_points(points: np.ndarray) -> UnitSphere:
-    """PU-GAN/PU-GCN ``normalize_point_cloud``: centroid of the points, furthest distance."""
-    points = _check_points(points, "points")
-    centre = points.mean(axis=0)
-    radius = float(np.sqrt(((points - centre) ** 2).sum(axis=1)).max())
-    if not radius > 0:
+    """PU-GAN/PU-GCN ``normalize_point_cloud``: centroid of the points, furthest distance
+    (`puup.geometry.centroid_unit_sphere`). Raises ValueError when all points coincide."""
+    points = check_points(points, name="points", **_POINTS)
+    sphere = centroid_unit_sphere(points)
+    if not sphere.radius > 0:
         raise ValueError("points are all identical: the unit sphere is undefined")
-    return UnitSphere(centre, radius)
+    return UnitSphere(sphere.centre, float(sphere.radius))
 
 
 def unit_sphere_of_mesh(mesh) -> UnitSphere:
@@ -182,7 +144,7 @@ def unit_sphere_of_mesh(mesh) -> UnitSphere:
 
     Both are independent of the tessellation (the furthest surface point is always a vertex).
     """
-    v, f = _check_mesh(mesh)
+    v, f = _unpack_mesh(mesh)
     areas = face_areas((v, f))
     if not areas.sum() > 0:
         raise ValueError("mesh has zero surface area: every face is degenerate")
@@ -220,8 +182,8 @@ def nearest_distances(a: np.ndarray, b: np.ndarray, *, normalise: Normalise = "n
     """
     from scipy.spatial import cKDTree
 
-    a = _check_points(a, "a")
-    b = _check_points(b, "b")
+    a = check_points(a, name="a", **_POINTS)
+    b = check_points(b, name="b", **_POINTS)
     a, b = _normalise_pair(a, b, normalise)
     a_to_b, _ = cKDTree(b).query(a, k=1)
     b_to_a, _ = cKDTree(a).query(b, k=1)
@@ -301,8 +263,8 @@ def emd(
     from scipy.optimize import linear_sum_assignment
     from scipy.spatial.distance import cdist
 
-    a = _check_points(a, "a")
-    b = _check_points(b, "b")
+    a = check_points(a, name="a", **_POINTS)
+    b = check_points(b, name="b", **_POINTS)
     if len(a) != len(b):
         raise ValueError(f"EMD needs sets of equal size, got {len(a)} and {len(b)} points")
     a, b = _normalise_pair(a, b, normalise)
@@ -354,7 +316,7 @@ class SteinerGraph:
     ):
         from scipy import sparse
 
-        v, f = _check_mesh(mesh)
+        v, f = _unpack_mesh(mesh)
         if not (max_distance > 0 and math.isfinite(max_distance)):
             raise ValueError(f"max_distance must be a positive finite length, got {max_distance!r}")
         if not (spacing > 0 and math.isfinite(spacing)):
@@ -599,8 +561,8 @@ def geodesic_distances(
     """
     if not (max_distance > 0 and math.isfinite(max_distance)):
         raise ValueError(f"max_distance must be a positive finite length, got {max_distance!r}")
-    src = project_to_surface(sources, mesh)
-    tgt = project_to_surface(targets, mesh)
+    src = closest_points_on_mesh(sources, mesh)
+    tgt = closest_points_on_mesh(targets, mesh)
     graph = SteinerGraph(
         mesh,
         src,
@@ -738,7 +700,7 @@ def disk_counts(
     if isinstance(n_disks, bool) or not isinstance(n_disks, (int, np.integer)) or n_disks < 1:
         raise ValueError(f"n_disks must be an int >= 1, got {n_disks!r}")
     area = float(face_areas(mesh).sum())
-    projected = project_to_surface(points, mesh)
+    projected = closest_points_on_mesh(points, mesh)
     centres = sample_surface(mesh, int(n_disks), seed=seed)
     radii = [disk_radius(area, q) for q in p]
     return count_points_in_disks(mesh, projected, centres, radii, metric=metric)
@@ -851,13 +813,13 @@ def evaluate(
     unit-sphere test meshes; CD, HD, EMD and NUC do not depend on it.
     """
     t0 = time.perf_counter()
-    pred = _check_points(pred, "prediction")
-    v, f = _check_mesh(mesh)
+    pred = check_points(pred, name="prediction", **_POINTS)
+    v, f = _unpack_mesh(mesh)
     scale = 1.0
     if normalise_mesh:
         sphere = unit_sphere_of_mesh((v, f))
         v, pred, scale = sphere.apply(v), sphere.apply(pred), sphere.radius
-        gt = None if gt is None else sphere.apply(_check_points(gt, "ground truth"))
+        gt = None if gt is None else sphere.apply(check_points(gt, name="ground truth", **_POINTS))
     mesh = (v, f)
     p = _check_p_values(p_values)
     dist = point_to_surface(pred, mesh)
@@ -877,7 +839,7 @@ def evaluate(
         disk_counts=counts,
     )
     if gt is not None:
-        gt = _check_points(gt, "ground truth")
+        gt = check_points(gt, name="ground truth", **_POINTS)
         d = nearest_distances(pred, gt, normalise="each")
         result.n_gt_points = len(gt)
         result.cd = float(np.mean(d.a_to_b**2) + np.mean(d.b_to_a**2))

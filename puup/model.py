@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from puup import defaults
+from puup.checks import check_shape
 from puup.errors import InputError
 
 # Keys every model file must carry, and the JSON type of each.
@@ -138,7 +139,6 @@ class Model:
 
     def run(self, patches: np.ndarray) -> np.ndarray:
         """patches: (B, patch_size, 3) float32 -> (B, rate * patch_size, 3) float32."""
-        if patches.ndim != 3 or patches.shape[1:] != (self.patch_size, 3):
-            raise ValueError(f"patches must have shape (B, {self.patch_size}, 3), got {patches.shape}")
+        check_shape(patches, ("B", self.patch_size, 3), name="patches")
         out = self.session.run(None, {self.input_name: np.ascontiguousarray(patches, dtype=np.float32)})[0]
         return out

@@ -22,7 +22,6 @@ open3d is imported inside the functions that need it (``puup --help`` stays inst
 
 from __future__ import annotations
 
-import contextlib
 import struct
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,8 @@ from typing import BinaryIO, Callable, Literal, NamedTuple
 import numpy as np
 
 from puup import defaults
+from puup._open3d import quiet_open3d
+from puup.checks import check_mesh, check_points, check_shape
 from puup.errors import InputError, PuupError
 
 NormalsMode = Literal["estimate", "keep"]
@@ -40,38 +41,16 @@ NORMALS_MODES = ("estimate", "keep")
 MESH_OUTPUT_SUFFIXES = {".ply": "ply", ".obj": "obj", ".stl": "stl"}
 # Bytes of a PLY file read to find its header (headers are a few hundred bytes).
 PLY_HEADER_LIMIT = 1 << 16
+# How every step takes a point (or normal) array: finite, as float64.
+_POINTS = {"dtype": np.float64, "finite": True}
 
 
 # ----------------------------------------------------------------------------- checks
 
 
-def _check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
-    """Return ``points`` as (N, 3) float64, or raise TypeError/ValueError naming ``name``."""
-    if not isinstance(points, np.ndarray):
-        raise TypeError(f"{name} must be a numpy array, got {type(points).__name__}")
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
-    if points.dtype.kind not in "fiu":
-        raise TypeError(f"{name} must be a float array, got dtype {points.dtype}")
-    points = points.astype(np.float64, copy=False)
-    if not np.isfinite(points).all():
-        raise ValueError(f"{name} has {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows")
-    return points
-
-
 def _check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``vertices`` (V, 3) -> float64 and ``faces`` (F, 3) -> int64 indices, or ValueError."""
-    vertices = np.asarray(vertices)
-    faces = np.asarray(faces)
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
-    if len(faces) and not np.issubdtype(faces.dtype, np.integer):
-        raise TypeError(f"faces must be integer indices, got dtype {faces.dtype}")
-    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise ValueError(f"faces index vertices 0..{len(vertices) - 1}, got {faces.min()}..{faces.max()}")
-    return vertices.astype(np.float64, copy=False), faces.astype(np.int64, copy=False)
+    """`puup.checks.check_mesh` with no face required (for write_mesh, which checks that itself)."""
+    return check_mesh(vertices, faces, allow_empty=True)
 
 
 def check_surface_points(points: np.ndarray, *, min_points: int = defaults.RECONSTRUCT_MIN_POINTS) -> np.ndarray:
@@ -81,7 +60,7 @@ def check_surface_points(points: np.ndarray, *, min_points: int = defaults.RECON
     (second principal extent below COLLINEAR_TOLERANCE of the first). Returns the
     principal extents: ``(3,) float64`` singular values of the centred points, descending.
     """
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     n = len(points)
     if n < min_points:
         raise InputError(
@@ -149,11 +128,7 @@ def check_point_input(path: str | Path) -> None:
 # ----------------------------------------------------------------------------- normals
 
 
-@contextlib.contextmanager
-def _quiet_open3d(o3d):
-    """open3d prints warnings on stdout, which carries only results: silence them."""
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        yield
+_quiet_open3d = quiet_open3d  # the name _mesh_face_count uses (the file checks move to puup.io)
 
 
 def _point_cloud(o3d, points: np.ndarray, normals: np.ndarray | None = None):
@@ -168,7 +143,7 @@ def median_spacing(points: np.ndarray) -> float:
     ignoring exact duplicates; in point units, not squared. 0.0 when all coincide."""
     from scipy.spatial import cKDTree
 
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     if len(points) < 2:
         raise ValueError(f"points must have at least 2 rows to have a spacing, got {len(points)}")
     unique = np.unique(points, axis=0)
@@ -182,29 +157,34 @@ def estimate_normals(
     points: np.ndarray,
     *,
     k: int = defaults.NORMAL_K,
-    radius_spacings: float = defaults.NORMAL_RADIUS_SPACINGS,
+    radius_spacings: float | None = defaults.NORMAL_RADIUS_SPACINGS,
 ) -> np.ndarray:
     """Unoriented unit normals by a PCA plane fit over each point's neighbourhood.
 
     points: (N, 3) float array. The neighbourhood is the ``k`` nearest points no farther
     than ``radius_spacings`` x the median nearest-neighbour spacing (open3d's hybrid
-    search), so it scales with the cloud's density. Returns ``(N, 3) float64`` unit
-    normals with arbitrary signs (see `orient_normals`).
+    search), so it scales with the cloud's density; ``radius_spacings=None`` takes the
+    ``k`` nearest points at any distance (open3d's kNN search; bench/baselines' normals).
+    Returns ``(N, 3) float64`` unit normals with arbitrary signs (see `orient_normals`).
     """
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     if k < 3:
         raise ValueError(f"k must be >= 3 (a plane needs 3 points), got {k}")
-    if not radius_spacings > 0:
-        raise ValueError(f"radius_spacings must be > 0, got {radius_spacings}")
+    if radius_spacings is not None and not radius_spacings > 0:
+        raise ValueError(f"radius_spacings must be > 0 or None, got {radius_spacings}")
     from puup._open3d import import_open3d
 
     o3d = import_open3d()
-    spacing = median_spacing(points)
-    if not spacing > 0:
-        raise InputError(f"all {len(points):,} points are at one location; there is no surface to reconstruct")
+    if radius_spacings is None:
+        search = o3d.geometry.KDTreeSearchParamKNN(knn=int(k))
+    else:
+        spacing = median_spacing(points)
+        if not spacing > 0:
+            raise InputError(f"all {len(points):,} points are at one location; there is no surface to reconstruct")
+        search = o3d.geometry.KDTreeSearchParamHybrid(radius=radius_spacings * spacing, max_nn=k)
     pcd = _point_cloud(o3d, points)
-    with _quiet_open3d(o3d):
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_spacings * spacing, max_nn=k))
+    with quiet_open3d(o3d):
+        pcd.estimate_normals(search)
     return _unit_rows(np.asarray(pcd.normals, dtype=np.float64))
 
 
@@ -239,8 +219,8 @@ def orient_normals_fallback(points: np.ndarray, normals: np.ndarray) -> Oriented
     star-shaped objects. Returns OrientedNormals with method "fallback-axis" or
     "fallback-centroid".
     """
-    points = _check_points(points)
-    normals = _check_points(normals, "normals")
+    points = check_points(points, **_POINTS)
+    normals = check_points(normals, name="normals", **_POINTS)
     centred = points - points.mean(axis=0)
     values, vectors = np.linalg.eigh(centred.T @ centred)
     extents = np.sqrt(np.clip(values, 0.0, None))
@@ -255,28 +235,42 @@ def orient_normals_fallback(points: np.ndarray, normals: np.ndarray) -> Oriented
     return OrientedNormals(np.where((side < 0)[:, None], -normals, normals), method, None)
 
 
-def orient_normals(points: np.ndarray, normals: np.ndarray, *, k: int = defaults.ORIENT_K) -> OrientedNormals:
+# How orient_normals chooses the global sign after propagation.
+OUTWARD_RULES = ("sum", "majority")
+
+
+def orient_normals(
+    points: np.ndarray,
+    normals: np.ndarray,
+    *,
+    k: int = defaults.ORIENT_K,
+    outward: Literal["sum", "majority"] = "sum",
+) -> OrientedNormals:
     """Sign normals consistently by tangent-plane propagation, with a stated fallback.
 
     points, normals: (N, 3) float arrays; normals need not be oriented. Propagation runs
     along a Riemannian graph over the ``k`` nearest neighbours (open3d
     ``orient_normals_consistent_tangent_plane``); then all normals are flipped together
-    if most point towards the centroid. When open3d fails (it raises on exactly planar
-    clouds) the result is `orient_normals_fallback`, with ``note`` saying why.
+    when they point towards the centroid on balance: ``outward="sum"`` when the sum of
+    ``n . (p - centroid)`` is negative (puup reconstruct), ``"majority"`` when more than
+    half of those products are (bench/baselines). When open3d fails (it raises on exactly
+    planar clouds) the result is `orient_normals_fallback`, with ``note`` saying why.
     Returns OrientedNormals (``(N, 3) float64``).
     """
-    points = _check_points(points)
-    normals = _check_points(normals, "normals")
+    points = check_points(points, **_POINTS)
+    normals = check_points(normals, name="normals", **_POINTS)
     if normals.shape != points.shape:
         raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
     if k < 3:
         raise InputError(f"--orient-k must be >= 3, got {k}")
+    if outward not in OUTWARD_RULES:
+        raise ValueError(f"outward must be one of {', '.join(OUTWARD_RULES)}, got {outward!r}")
     from puup._open3d import import_open3d
 
     o3d = import_open3d()
     pcd = _point_cloud(o3d, points, normals)
     try:
-        with _quiet_open3d(o3d):
+        with quiet_open3d(o3d):
             pcd.orient_normals_consistent_tangent_plane(int(k))
     except RuntimeError as exc:
         reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0].split(". ")[0][:160]
@@ -284,7 +278,9 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, *, k: int = defaults
         how = FALLBACK_DESCRIPTIONS[fallback.method]
         return fallback._replace(note=f"tangent-plane orientation failed ({reason}); {how} instead")
     oriented = _unit_rows(np.asarray(pcd.normals, dtype=np.float64))
-    if np.einsum("ij,ij->i", oriented, points - points.mean(axis=0)).sum() < 0:
+    side = np.einsum("ij,ij->i", oriented, points - points.mean(axis=0))
+    inward = side.sum() < 0 if outward == "sum" else np.sum(side < 0) > len(points) / 2
+    if inward:
         oriented = -oriented
     return OrientedNormals(oriented, "tangent-plane", None)
 
@@ -318,14 +314,14 @@ def poisson_surface(
     threads (only 1 is bit-reproducible; see defaults.POISSON_THREADS). Returns PoissonSurface.
     Raises PuupError when Poisson returns no faces.
     """
-    points = _check_points(points)
-    normals = _check_points(normals, "normals")
+    points = check_points(points, **_POINTS)
+    normals = check_points(normals, name="normals", **_POINTS)
     validate_poisson_options(depth=depth, scale=scale, threads=threads)
     from puup._open3d import import_open3d
 
     o3d = import_open3d()
     pcd = _point_cloud(o3d, points, normals)
-    with _quiet_open3d(o3d):
+    with quiet_open3d(o3d):
         mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=int(depth), scale=float(scale), linear_fit=bool(linear_fit), n_threads=int(threads)
         )
@@ -358,7 +354,7 @@ def keep_vertices(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> 
     """Drop the vertices where ``keep`` (V,) bool is False, the faces using any of them, and
     the vertices no remaining face uses. Returns ``(vertices (V', 3) float64, faces (F', 3)
     int64)`` with faces re-indexed into the new vertices, in their original order."""
-    vertices, faces = _check_mesh_arrays(vertices, faces)
+    vertices, faces = check_mesh(vertices, faces, allow_empty=True)
     keep = np.asarray(keep, dtype=bool)
     if keep.shape != (len(vertices),):
         raise ValueError(f"keep must have shape ({len(vertices)},), got {keep.shape}")
@@ -375,7 +371,7 @@ def merge_duplicate_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
     remove_degenerate_triangles): Poisson's iso-surface can place two vertices on one spot.
     Returns ``(vertices (V', 3) float64, faces (F', 3) int64)``: the first copy of each
     vertex, in first-use order of the unique rows, faces in their original order."""
-    vertices, faces = _check_mesh_arrays(vertices, faces)
+    vertices, faces = check_mesh(vertices, faces, allow_empty=True)
     _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
     canonical = first[inverse.ravel()]  # each vertex -> index of its first copy
     faces = canonical[faces]
@@ -390,7 +386,7 @@ def trim_low_density(
 
     quantile 0 keeps everything. Returns ``(vertices, faces)`` as `keep_vertices`.
     """
-    vertices, faces = _check_mesh_arrays(vertices, faces)
+    vertices, faces = check_mesh(vertices, faces, allow_empty=True)
     densities = np.asarray(densities, dtype=np.float64)
     if densities.shape != (len(vertices),):
         raise ValueError(f"densities must have shape ({len(vertices)},), got {densities.shape}")
@@ -407,7 +403,7 @@ def mesh_pieces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    vertices, faces = _check_mesh_arrays(vertices, faces)
+    vertices, faces = check_mesh(vertices, faces, allow_empty=True)
     if len(faces) == 0:
         return np.zeros(0, dtype=np.int64)
     rows = faces[:, [0, 1, 2]].ravel()
@@ -425,7 +421,7 @@ def remove_small_pieces(
 
     Returns ``(vertices (V', 3) float64, faces (F', 3) int64, pieces removed)``.
     """
-    vertices, faces = _check_mesh_arrays(vertices, faces)
+    vertices, faces = check_mesh(vertices, faces, allow_empty=True)
     if not 0.0 <= min_fraction <= 1.0:
         raise ValueError(f"min_fraction must be in [0, 1], got {min_fraction!r}")
     if len(faces) == 0:
@@ -451,8 +447,7 @@ def is_watertight(faces: np.ndarray) -> bool:
     edge-manifold); self-intersections are not checked. An empty mesh is not watertight.
     """
     faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
+    check_shape(faces, ("F", 3), name="faces")
     if len(faces) == 0:
         return False
     edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
@@ -520,7 +515,7 @@ def reconstruct_points(
     Raises InputError for clouds with no surface (`check_surface_points`) or bad options,
     PuupError when Poisson or trimming leaves no faces.
     """
-    points = _check_points(points)
+    points = check_points(points, **_POINTS)
     validate_poisson_options(depth=depth, scale=scale, trim_quantile=trim_quantile, orient_k=orient_k, threads=threads)
     check_surface_points(points)
     marks: list[tuple[str, float]] = []  # (stage key, start time)
@@ -537,7 +532,7 @@ def reconstruct_points(
         oriented = orient_normals(points, raw, k=orient_k)
         normals_used, source, method, note = oriented.normals, "estimated", oriented.method, oriented.note
     else:
-        normals_used = _check_points(normals, "normals")
+        normals_used = check_points(normals, name="normals", **_POINTS)
         if normals_used.shape != points.shape:
             raise ValueError(f"normals must have the shape of points {points.shape}, got {normals_used.shape}")
         source, method, note = "file", "file", None

@@ -10,7 +10,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from puup.geometry import sample_farthest_points
+from puup.checks import check_mesh
+from puup.geometry import bbox_unit_sphere, sample_farthest_points
 
 # Dense uniform candidates per Poisson-disk point kept: FPS over 10x as many candidates
 # gives a spacing within a few percent of a true maximal Poisson-disk set.
@@ -22,20 +23,6 @@ class SurfaceSample(NamedTuple):
 
     points: np.ndarray
     face_index: np.ndarray
-
-
-def check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Raise ValueError/TypeError unless ``vertices (V, 3)`` and ``faces (F >= 1, 3)`` integer indices match."""
-    if not isinstance(vertices, np.ndarray) or vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must be an array of shape (V, 3), got {getattr(vertices, 'shape', type(vertices))}")
-    if not isinstance(faces, np.ndarray) or faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must be an array of shape (F, 3), got {getattr(faces, 'shape', type(faces))}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise TypeError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
-    if len(faces) == 0:
-        raise ValueError("faces is empty; a mesh needs at least one triangle")
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise ValueError(f"faces index outside [0, {len(vertices)}): min {faces.min()}, max {faces.max()}")
 
 
 def corner_areas(corners: np.ndarray) -> np.ndarray:
@@ -66,10 +53,10 @@ def sample_surface_points(vertices: np.ndarray, faces: np.ndarray, n: int, *, rn
     ``vertices: (V, 3)`` float (converted to float64), ``faces: (F, 3)`` integer indices.
     Returns points ``(n, 3) float64`` and the ``(n,) int64`` face each lies on.
     """
-    check_mesh_arrays(np.asarray(vertices), faces)
+    vertices, faces = check_mesh(vertices, faces)
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
-    corners = np.asarray(vertices, dtype=np.float64)[faces]
+    corners = vertices[faces]
     cumulative = np.cumsum(corner_areas(corners))
     if not cumulative[-1] > 0:
         raise ValueError("mesh has zero surface area")
@@ -86,7 +73,7 @@ def sample_poisson_disk(vertices: np.ndarray, faces: np.ndarray, n: int, *, rng:
 
 
 def normalise_mesh_vertices(vertices: np.ndarray) -> np.ndarray:
-    """Centre on the bounding-box centre and scale the farthest vertex to distance 1."""
+    """Centre on the bounding-box centre and scale the farthest vertex to distance 1
+    (`puup.geometry.bbox_unit_sphere`): ``vertices (V, 3)`` float -> ``(V, 3) float64``."""
     v = np.asarray(vertices, np.float64)
-    v = v - (v.min(0) + v.max(0)) / 2
-    return v / np.linalg.norm(v, axis=1).max()
+    return bbox_unit_sphere(v).apply(v)

@@ -1,4 +1,4 @@
-"""The upsampling pipeline: tile -> normalise -> infer -> merge, repeated per pass."""
+"""The upsampling pipeline: tile -> normalise -> infer -> refine -> merge, repeated per pass."""
 
 from __future__ import annotations
 
@@ -10,9 +10,11 @@ from typing import Callable
 import numpy as np
 
 from puup import defaults
+from puup.checks import check_points
 from puup.errors import InputError
-from puup.geometry import clamp_to_inputs, denormalise_patches, normalise_patches, project_to_surface, spread_points
+from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
+from puup.refine import clamp_to_inputs, project_to_surface, spread_points
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -97,10 +99,10 @@ def upsample_pass(
 ) -> tuple[np.ndarray, PassStats]:
     """One pass: points (N, 3) float64 -> (n_out, 3) float64.
 
-    refine: before the FPS merge, refine the network's outputs: geometry.project_to_surface
+    refine: before the FPS merge, refine the network's outputs (puup.refine): project_to_surface
     moves them onto the surface of the input points, `spread` iterations of
-    geometry.spread_points (0: none) push clumped points apart, a second projection puts
-    them back on the surface, and geometry.clamp_to_inputs keeps them from reaching past
+    spread_points (0: none) push clumped points apart, a second projection puts
+    them back on the surface, and clamp_to_inputs keeps them from reaching past
     the input's tips and rims. on_batch(done, total) is called
     after each batch of patches (progress bars).
     """
@@ -117,7 +119,7 @@ def upsample_pass(
         norm = normalise_patches(points[rows])
         orders = [order_patch_fps(p) for p in norm.points]
         ordered = np.stack([p[o] for p, o in zip(norm.points, orders)])
-        out = denormalise_patches(model.run(ordered), norm.centers, norm.scales)  # (b, r * P, 3)
+        out = denormalise_patches(model.run(ordered), norm.centres, norm.scales)  # (b, r * P, 3)
         # output row j * P + i comes from ordered input i; keep the rows of owned points
         keep = np.stack([np.tile(owned[lo + k][o], r) for k, o in enumerate(orders)])
         kept = out[keep]
@@ -179,8 +181,7 @@ def upsample_points(
     the same output bit for bit. refine, spread: see upsample_pass. on_pass(i, n_passes, n_patches_estimate) announces each pass.
     Raises InputError for fewer than defaults.MIN_POINTS points.
     """
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    check_points(points)
     n = len(points)
     if n < defaults.MIN_POINTS:
         raise InputError(f"the cloud has {n} finite points; puup needs at least {defaults.MIN_POINTS}")

@@ -103,7 +103,7 @@ def test_bad_points_raise(upsample):
         upsample(np.zeros((10, 2)), 40)
     with pytest.raises(TypeError, match="points must be a numpy array, got list"):
         upsample([[0.0, 0, 0]] * 10, 40)
-    with pytest.raises(ValueError, match="points has non-finite coordinates"):
+    with pytest.raises(ValueError, match="points must be finite, got non-finite coordinates in 10 of 10 points"):
         upsample(np.full((10, 3), np.nan), 40)
     with pytest.raises(ValueError, match="points needs at least 4 points, got 3"):
         upsample(np.eye(3), 40)

@@ -2,6 +2,9 @@ import numpy as np
 import pytest
 
 from puup.geometry import (
+    UnitSphere,
+    bbox_unit_sphere,
+    centroid_unit_sphere,
     denormalise_patches,
     knn_points,
     normalise_patches,
@@ -10,7 +13,6 @@ from puup.geometry import (
 )
 
 from conftest import assert_close
-from puup import geometry as G
 
 
 def cloud(n, seed=0):
@@ -61,6 +63,35 @@ def test_fps_rejects_bad_k():
         sample_farthest_points(cloud(10), 11)
 
 
+def test_fps_rejects_bad_start():
+    with pytest.raises(ValueError, match=r"start must be in \[0, 10\), got 10"):
+        sample_farthest_points(cloud(10), 3, start=10)
+
+
+def test_fps_bucket_height_defaults_to_the_capped_log2():
+    pts = cloud(10_000, 7)  # floor(log2 10000) = 13, capped at defaults.FPS_BUCKET_HEIGHT = 7
+    default = sample_farthest_points(pts, 2000, exact=False)
+    assert np.array_equal(default, sample_farthest_points(pts, 2000, exact=False, bucket_height=7))
+    low = sample_farthest_points(pts, 2000, exact=False, bucket_height=3)
+    assert len(np.unique(low)) == 2000 and low.dtype == np.int64
+
+
+def test_fps_centres_georeferenced_coordinates_before_float32():
+    # 0.5 m of spread 5,000 km from the origin: float32 steps are 0.25-0.5 m out there, so
+    # only the centred search finds the float64 FPS order
+    pts = np.array([512_345.678, 5_403_210.123, 250.0]) + cloud(300, 8) * 0.5
+    assert np.array_equal(sample_farthest_points(pts, 40, exact=True), sample_farthest_points_naive(pts, 40))
+    unit = cloud(300, 8)  # near the origin, the uncentred search gives the same order
+    assert np.array_equal(sample_farthest_points(unit, 40, exact=True, centre=False), sample_farthest_points_naive(unit, 40))
+
+
+def test_fps_of_every_point():
+    pts = cloud(50, 9)
+    assert np.array_equal(sample_farthest_points(pts, 50), np.arange(50))  # no search: every index
+    order = sample_farthest_points(pts, 50, exact=True)
+    assert np.array_equal(order, sample_farthest_points_naive(pts, 50)) and order[0] == 0
+
+
 def test_fps_rejects_bad_shape():
     with pytest.raises(ValueError, match=r"points must have shape \(N, 3\), got \(10, 2\)"):
         sample_farthest_points(np.zeros((10, 2)), 3)
@@ -80,82 +111,44 @@ def test_normalise_round_trip_keeps_georeferenced_precision():
     norm = normalise_patches(patches)
     assert norm.points.dtype == np.float32
     assert_close(np.linalg.norm(norm.points, axis=2).max(axis=1), [1.0, 1.0], atol=1e-6)
-    back = denormalise_patches(norm.points, norm.centers, norm.scales)
+    back = denormalise_patches(norm.points, norm.centres, norm.scales)
     # float32 in a unit sphere of radius ~1.5 m: well under a millimetre
     assert np.abs(back - patches).max() < 1e-6
+
+
+def test_centroid_unit_sphere_hand_case_and_batches():
+    pts = np.array([[0.0, 0, 0], [2, 0, 0], [0, 2, 0], [2, 2, 0]])
+    sphere = centroid_unit_sphere(pts)
+    assert_close(sphere.centre, [1.0, 1.0, 0.0])
+    assert sphere.radius == pytest.approx(np.sqrt(2))
+    assert_close(sphere.apply(pts), (pts - [1.0, 1.0, 0.0]) / np.sqrt(2))
+    batch = cloud(60, 10).reshape(3, 20, 3)
+    together = centroid_unit_sphere(batch)
+    for b in range(3):  # one sphere per patch, bit for bit the same as alone
+        alone = centroid_unit_sphere(batch[b])
+        assert np.array_equal(together.centre[b], alone.centre) and together.radius[b] == alone.radius
+        assert np.array_equal(together.apply(batch)[b], alone.apply(batch[b]))
+
+
+def test_bbox_unit_sphere_hand_case():
+    vertices = np.array([[0.0, 0, 0], [2, 0, 0], [2, 4, 0], [0, 4, 0], [1, 1, 0]])
+    sphere = bbox_unit_sphere(vertices)  # the centroid would be (1, 1.8, 0)
+    assert_close(sphere.centre, [1.0, 2.0, 0.0])
+    assert sphere.radius == pytest.approx(np.sqrt(5)) and isinstance(sphere.radius, float)
+    assert_close(np.linalg.norm(sphere.apply(vertices), axis=1).max(), 1.0, atol=1e-15)
+    assert_close(UnitSphere(np.zeros(3), 2.0).apply(vertices), vertices / 2)
 
 
 def test_normalise_rejects_degenerate_patch():
     with pytest.raises(ValueError, match="all its points at one location"):
         normalise_patches(np.ones((1, 8, 3)))
-
-
-# --- project_to_surface ----------------------------------------------------------------
+    with pytest.raises(ValueError, match=r"patches must have shape \(B, P, 3\), got \(8, 3\)"):
+        normalise_patches(np.ones((8, 3)))
 
 
 def _sphere(n: int, seed: int) -> np.ndarray:
     p = np.random.default_rng(seed).normal(size=(n, 3))
     return p / np.linalg.norm(p, axis=1, keepdims=True)
-
-
-def test_project_to_surface_matches_naive_reference():
-    points, queries = _sphere(2000, 0), _sphere(300, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (300, 1))
-    fast = G.project_to_surface(queries, points)
-    naive = G.project_to_surface_naive(queries, points)
-    np.testing.assert_allclose(fast, naive, atol=1e-7)
-
-
-def test_project_to_surface_lands_on_a_plane_exactly():
-    rng = np.random.default_rng(0)
-    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
-    queries = np.column_stack([rng.uniform(-0.5, 0.5, (50, 2)), rng.uniform(-0.01, 0.01, 50)])
-    out = G.project_to_surface(queries, points)
-    assert np.abs(out[:, 2]).max() < 1e-12
-    np.testing.assert_allclose(out[:, :2], queries[:, :2], atol=1e-12)  # moves along the normal only
-
-
-def test_project_to_surface_pulls_noisy_points_onto_a_sphere():
-    points = _sphere(3000, 0)
-    queries = _sphere(500, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (500, 1))
-    before = np.abs(np.linalg.norm(queries, axis=1) - 1).mean()
-    after = np.abs(np.linalg.norm(G.project_to_surface(queries, points), axis=1) - 1).mean()
-    assert before > 5e-3 and after < 1e-4  # measured 9.8e-3 -> 3.6e-6
-
-
-def test_project_to_surface_clamps_the_move():
-    rng = np.random.default_rng(0)
-    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
-    queries = np.array([[0.0, 0.0, 0.5]])
-    nearest = np.linalg.norm(points - queries[0], axis=1).min()
-    out = G.project_to_surface(queries, points, max_move=0.1)
-    assert out[0, 2] == pytest.approx(0.5 - 0.1 * nearest, abs=1e-12)
-    assert np.array_equal(G.project_to_surface(queries, points, max_move=0.0), queries)
-
-
-def test_project_to_surface_is_independent_of_chunk_and_workers():
-    points, queries = _sphere(1000, 0), _sphere(257, 1) * 1.01
-    a = G.project_to_surface(queries, points)
-    assert np.array_equal(a, G.project_to_surface(queries, points, chunk=10, workers=1))
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "match"),
-    [
-        ({"k": 5}, r"k must be an int in \[6, 100\] \(a quadric has 6 coefficients\), got 5"),
-        ({"k": 101}, r"k must be an int in \[6, 100\]"),
-        ({"max_move": -1.0}, "max_move must be >= 0, got -1.0"),
-        ({"max_residual": -0.5}, "max_residual must be >= 0, got -0.5"),
-        ({"chunk": 0}, "chunk must be >= 1, got 0"),
-    ],
-)
-def test_project_to_surface_rejects(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        G.project_to_surface(_sphere(10, 1), _sphere(100, 0), **kwargs)
-
-
-def test_project_to_surface_rejects_bad_shapes():
-    with pytest.raises(ValueError, match=r"queries must have shape \(N, 3\), got \(4, 2\)"):
-        G.project_to_surface(np.zeros((4, 2)), _sphere(100, 0))
 
 
 def test_knn_points_reuses_a_tree_of_the_same_points():
@@ -167,128 +160,3 @@ def test_knn_points_reuses_a_tree_of_the_same_points():
     assert np.array_equal(a.idx, b.idx) and np.array_equal(a.dists, b.dists)
     with pytest.raises(ValueError, match="tree holds 400 points but points has 500"):
         knn_points(points, queries, 7, tree=cKDTree(points[:400]))
-
-
-def _grid_plane(n_side: int) -> np.ndarray:
-    """(n_side^2, 3) points of a unit-spaced square grid on z = 0."""
-    x, y = np.meshgrid(np.arange(n_side, dtype=np.float64), np.arange(n_side, dtype=np.float64))
-    return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
-
-
-def test_spread_points_matches_naive_reference():
-    rng = np.random.default_rng(0)
-    points = _sphere(300, 0)
-    queries = np.repeat(points, 4, axis=0) + rng.normal(scale=0.02, size=(1200, 3))
-    fast = G.spread_points(queries, points, rate=4, iters=3)  # lists rebuilt at iterations 0 and 2
-    naive = G.spread_points_naive(queries, points, rate=4, iters=3)
-    np.testing.assert_allclose(fast, naive, atol=1e-12)
-    every = G.spread_points(queries, points, rate=4, iters=3, refresh=1)
-    np.testing.assert_allclose(every, G.spread_points_naive(queries, points, rate=4, iters=3, refresh=1), atol=1e-12)
-    assert not np.array_equal(every, fast)  # the refresh interval matters, and both are checked
-    assert np.abs(fast - queries).max() > 1e-3  # it did move points
-
-
-def test_spread_points_hand_case_pushes_a_close_pair_apart():
-    # Grid spacing 1, density_k 4: r_4 = 1 at interior points, density 4 / pi; rate 1 and
-    # spacing 1 give target sqrt(pi / 4) = 0.886. Two new points 0.2 apart, far from the
-    # others, each move by step * 0.5 * (0.886 - 0.2) away from the other.
-    points = _grid_plane(9)
-    pair = np.array([[4.4, 4.5, 0.0], [4.6, 4.5, 0.0]])
-    others = points[np.linalg.norm(points[:, :2] - [4.5, 4.5], axis=1) > 2.5] + [0.0, 0.0, 0.0]
-    queries = np.concatenate([pair, others])
-    out = G.spread_points(queries, points, rate=1, iters=1, step=1.0, spacing=1.0, k=1, density_k=4)
-    shift = 0.5 * (np.sqrt(np.pi / 4) - 0.2)
-    assert_close(out[:2], pair + [[-shift, 0, 0], [shift, 0, 0]], atol=1e-12)
-
-
-def test_spread_points_evens_out_a_clumped_plane():
-    rng = np.random.default_rng(1)
-    points = _grid_plane(30)
-    queries = np.repeat(points, 4, axis=0) + np.column_stack([rng.normal(scale=0.15, size=(3600, 2)), np.zeros(3600)])
-    inner = lambda p: p[(np.abs(p[:, :2] - 14.5) < 10).all(axis=1)]  # away from the rim
-    before = knn_points(queries, inner(queries), 2).dists[:, 1]
-    out = G.spread_points(queries, points, rate=4)
-    after = knn_points(out, inner(out), 2).dists[:, 1]
-    assert np.abs(out[:, 2]).max() == 0.0  # in-plane neighbours push in the plane
-    assert np.percentile(before, 10) < 0.15 and np.percentile(after, 10) > 0.3  # measured 0.08 -> 0.35
-    assert np.array_equal(out, G.spread_points(queries, points, rate=4, workers=1))
-    assert np.array_equal(out, G.spread_points(queries, points, rate=4, chunk=1000, workers=2))
-    assert np.array_equal(G.spread_points(queries, points, rate=4, iters=0), queries)
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "match"),
-    [
-        ({"rate": 0}, "rate, step and spacing must be > 0, got 0, 0.7, 1.1"),
-        ({"rate": 4, "iters": -1}, "iters must be >= 0, chunk and refresh >= 1, got -1, 16384, 2"),
-        ({"rate": 4, "chunk": 0}, "iters must be >= 0, chunk and refresh >= 1, got 4, 0, 2"),
-        ({"rate": 4, "refresh": 0}, "iters must be >= 0, chunk and refresh >= 1, got 4, 16384, 0"),
-        ({"rate": 4, "k": 40}, r"k must be in \[1, 39\] and density_k in \[1, 99\], got 40, 10"),
-    ],
-)
-def test_spread_points_rejects(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        G.spread_points(_sphere(40, 1), _sphere(100, 0), **kwargs)
-
-
-def test_clamp_to_inputs_pulls_back_points_past_an_edge_and_keeps_inner_ones():
-    points = _grid_plane(5)  # x, y in 0..4
-    queries = np.array([
-        [2.3, 2.4, 0.0],   # inside: unchanged
-        [4.6, 2.0, 0.0],   # 0.6 past the x = 4 edge, nearest (4, 2): no neighbour further in +x
-        [4.3, 2.3, 0.0],   # past the edge diagonally: the +y neighbour (4, 3) reaches 1 * 0.707
-        [-0.2, -0.2, 0.0],  # past a corner: back to (0, 0)
-    ])
-    out = G.clamp_to_inputs(queries, points)
-    assert_close(out[0], queries[0])
-    assert_close(out[1], [4.0, 2.0, 0.0], atol=1e-12)
-    assert_close(out[2], queries[2], atol=1e-12)  # reach 0.707 > its 0.42 offset: inside the span
-    assert_close(out[3], [0.0, 0.0, 0.0], atol=1e-12)
-    assert_close(out, G.clamp_to_inputs_naive(queries, points), atol=1e-12)
-
-
-def test_clamp_to_inputs_matches_naive_reference_on_a_sphere_cap():
-    rng = np.random.default_rng(3)
-    cap = _sphere(3000, 0)
-    cap = cap[cap[:, 2] > 0.3]  # an open surface with a rim
-    queries = cap[rng.integers(len(cap), size=400)] * 1.01 + rng.normal(scale=0.05, size=(400, 3))
-    out = G.clamp_to_inputs(queries, cap)
-    assert_close(out, G.clamp_to_inputs_naive(queries, cap), atol=1e-12)
-    assert np.array_equal(out, G.clamp_to_inputs(queries, cap, chunk=37, workers=2))
-    past = lambda p: (0.3 - p[:, 2]).max()  # furthest reach past the rim
-    assert past(queries) > 0.05 and past(out) < 0.03  # measured 0.064 -> 0.024 (input spacing ~0.065)
-
-
-def test_clamp_to_inputs_rejects_bad_k():
-    with pytest.raises(ValueError, match=r"k must be in \[1, 9\] and chunk >= 1, got 10, 16384"):
-        G.clamp_to_inputs(_sphere(5, 1), _sphere(10, 0), k=10)
-
-
-def test_project_to_surface_leaves_points_between_two_sheets_alone():
-    # 10 neighbours on a unit ring, alternately on z = 0 and z = 0.6 (the two sides of a thin
-    # part): no quadric over (x, y) follows a 5-fold zig-zag, the fit's weighted RMS residual
-    # is between 0.25 and 0.28 (in units of d_10), over 0.2, and the query must stay where it is
-    angles = np.arange(10) * np.pi / 5
-    points = np.column_stack([np.cos(angles), np.sin(angles), np.where(np.arange(10) % 2, 0.6, 0.0)])
-    queries = np.array([[0.0, 0.0, 0.45]])
-    assert np.array_equal(G.project_to_surface(queries, points), queries)
-    assert np.array_equal(G.project_to_surface_naive(queries, points), queries)
-    assert np.array_equal(G.project_to_surface(queries, points, max_residual=0.25), queries)
-    moved = G.project_to_surface(queries, points, max_residual=0.28)
-    assert 0.3 < moved[0, 2] < 0.35  # measured 0.3446: towards the middle of the two sheets
-    assert_close(moved, G.project_to_surface_naive(queries, points, max_residual=0.28), atol=1e-7)
-    flat = points * [1, 1, 0]  # one sheet: fits exactly, the gate never triggers
-    assert G.project_to_surface(queries, flat)[0, 2] == pytest.approx(0.0, abs=1e-9)
-
-
-def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
-    rng = np.random.default_rng(4)
-    x = rng.normal(size=(500, 10, 3)) * rng.uniform(0.01, 1, (500, 1, 3))
-    cov = np.matmul(x.transpose(0, 2, 1), x)
-    line = np.outer(np.linspace(-1, 1, 10), [1.0, 2.0, 2.0])[None]  # collinear: repeated zero eigenvalue
-    cov = np.concatenate([cov, np.matmul(line.transpose(0, 2, 1), line), np.zeros((1, 3, 3))])
-    frames = G._normal_frames(cov)
-    assert_close(np.matmul(frames.transpose(0, 2, 1), frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
-    _, vecs = np.linalg.eigh(cov[:500])
-    assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
-    assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line

@@ -98,10 +98,10 @@ def test_point_to_surface_hand_computed_and_against_naive():
     assert_close(M.point_to_surface(q, sphere), np.array(naive), atol=1e-6)
 
 
-def test_project_to_surface_lands_in_the_named_face():
+def test_closest_points_on_mesh_lands_in_the_named_face():
     sphere = icosphere(2)
     q = np.random.default_rng(2).normal(size=(200, 3))
-    proj = M.project_to_surface(q, sphere)
+    proj = M.closest_points_on_mesh(q, sphere)
     assert proj.points.shape == (200, 3) and proj.faces.dtype == np.int64
     tris = sphere.vertices[sphere.faces[proj.faces]]
     on_face = [point_triangle_distance_naive(p, tri) for p, tri in zip(proj.points, tris)]
@@ -231,7 +231,7 @@ def test_geodesic_on_a_folded_surface_is_the_unfolded_distance(fold_deg):
 def test_geodesic_on_a_sphere_matches_great_circles():
     sphere = icosphere(4)
     x = np.random.default_rng(5).normal(size=(500, 3))
-    proj = M.project_to_surface(x, sphere).points
+    proj = M.closest_points_on_mesh(x, sphere).points
     geo = M.geodesic_distances(sphere, proj[:50], proj, max_distance=0.5)
     u = proj / np.linalg.norm(proj, axis=1, keepdims=True)
     arc = np.arccos(np.clip(u[:50] @ u.T, -1, 1))
@@ -245,7 +245,7 @@ def test_geodesic_on_a_sphere_matches_great_circles():
 def test_geodesic_error_falls_with_more_steiner_points():
     sphere = icosphere(4)
     x = np.random.default_rng(6).normal(size=(300, 3))
-    proj = M.project_to_surface(x, sphere).points
+    proj = M.closest_points_on_mesh(x, sphere).points
     u = proj / np.linalg.norm(proj, axis=1, keepdims=True)
     arc = np.arccos(np.clip(u[:30] @ u.T, -1, 1))
     errors = []
@@ -258,7 +258,7 @@ def test_geodesic_error_falls_with_more_steiner_points():
 
 def test_geodesic_and_euclidean_disks_agree_on_a_plane_and_differ_on_a_fold():
     flat, embed = grid_mesh(8)
-    pts = M.project_to_surface(M.sample_surface(flat, 3000, seed=1).points, flat)
+    pts = M.closest_points_on_mesh(M.sample_surface(flat, 3000, seed=1).points, flat)
     centres = M.sample_surface(flat, 100, seed=2)
     radii = [0.05, 0.1, 0.2]
     geo = M.count_points_in_disks(flat, pts, centres, radii, metric="geodesic")
@@ -269,8 +269,8 @@ def test_geodesic_and_euclidean_disks_agree_on_a_plane_and_differ_on_a_fold():
     assert (geo <= euc).all() and (euc - geo).sum() < 2e-3 * euc.sum()
 
     v, embed = grid_mesh(8, width=2.0, fold_deg=20)
-    pts = M.project_to_surface(M.sample_surface(v, 3000, seed=1).points, v)
-    near_crease = M.project_to_surface(embed(np.full(50, 0.95), np.linspace(0.2, 0.8, 50)), v)
+    pts = M.closest_points_on_mesh(M.sample_surface(v, 3000, seed=1).points, v)
+    near_crease = M.closest_points_on_mesh(embed(np.full(50, 0.95), np.linspace(0.2, 0.8, 50)), v)
     geo = M.count_points_in_disks(v, pts, near_crease, radii, metric="geodesic")
     euc = M.count_points_in_disks(v, pts, near_crease, radii, metric="euclidean")
     assert (euc >= geo).all()  # geodesic >= Euclidean, so a geodesic disk holds no more
@@ -493,7 +493,7 @@ def test_remaining_argument_errors():
     cases = [
         (TypeError, "must be a float array", lambda: M.point_to_surface(np.array([["a", "b", "c"]]), mesh)),
         (TypeError, "must be a puup.io.Mesh", lambda: M.face_areas(42)),
-        (TypeError, "faces must be integer", lambda: M.face_areas(Mesh(np.eye(3), np.zeros((1, 3))))),
+        (TypeError, "faces must hold integer vertex indices", lambda: M.face_areas(Mesh(np.eye(3), np.zeros((1, 3))))),
         (ValueError, "vertices must have shape", lambda: M.face_areas(Mesh(flat_vertices, [[0, 1, 1]]))),
         (ValueError, "vertices must be finite", lambda: M.face_areas(Mesh(inf_vertices, [[0, 1, 2]]))),
         (ValueError, "n must be a non-negative int", lambda: M.sample_surface(mesh, -1)),

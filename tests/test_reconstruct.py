@@ -156,7 +156,7 @@ def test_bad_options_name_the_option(options, match):
     [
         ([[0.0, 0.0, 0.0]], TypeError, "points must be a numpy array, got list"),
         (np.zeros((10, 2)), ValueError, r"points must have shape \(N, 3\), got \(10, 2\)"),
-        (np.array([[0, 0, np.nan]] * 200), ValueError, "points has 200 non-finite rows"),
+        (np.array([[0, 0, np.nan]] * 200), ValueError, "points must be finite, got non-finite coordinates in 200 of 200 points"),
         (np.zeros((10, 3), dtype=bool), TypeError, "points must be a float array, got dtype bool"),
     ],
 )
@@ -192,7 +192,29 @@ def test_estimated_normals_are_perpendicular_to_the_surface():
     assert np.abs(flat[:, 2]).min() > 0.999
 
 
-@pytest.mark.parametrize(("options", "match"), [({"k": 2}, "k must be >= 3"), ({"radius_spacings": 0}, "radius_spacings must be > 0")])
+def test_knn_normals_take_the_k_nearest_at_any_distance():
+    from puup._open3d import import_open3d
+
+    o3d = import_open3d()
+    points = sphere_points()
+    normals = rc.estimate_normals(points, k=8, radius_spacings=None)
+    assert np.abs(np.einsum("ij,ij->i", normals, points)).min() > 0.98
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))  # the reference: open3d's kNN search
+    assert_close(normals, np.asarray(pcd.normals), atol=1e-15)
+    # where the cloud is sparse the radius (in median spacings) leaves fewer than k neighbours
+    uneven = points[(points[:, 2] < 0) | (np.arange(len(points)) % 20 == 0)]
+    sparse = uneven[:, 2] >= 0
+    knn = rc.estimate_normals(uneven, k=8, radius_spacings=None)
+    hybrid = rc.estimate_normals(uneven, k=8)
+    assert_close(knn[~sparse], hybrid[~sparse], atol=1e-12)  # dense side: the same 8 neighbours
+    assert np.abs(np.einsum("ij,ij->i", knn[sparse], hybrid[sparse])).min() < 0.99
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [({"k": 2}, "k must be >= 3"), ({"radius_spacings": 0}, "radius_spacings must be > 0 or None, got 0")],
+)
 def test_estimate_normals_options(options, match):
     with pytest.raises(ValueError, match=match):
         rc.estimate_normals(sphere_points(), **options)
@@ -227,6 +249,27 @@ def test_fallback_points_away_from_the_centroid_for_solid_clouds():
 def test_orient_k_is_checked():
     with pytest.raises(InputError, match="--orient-k must be >= 3, got 1"):
         rc.orient_normals(sphere_points(), sphere_points(), k=1)
+    with pytest.raises(ValueError, match="outward must be one of sum, majority, got 'most'"):
+        rc.orient_normals(sphere_points(), sphere_points(), outward="most")
+
+
+def test_outward_rules_differ_where_most_points_face_the_centroid():
+    # A torus (R 1, r 0.5) sampled with 65 % of its points on the inner side, where outward
+    # normals point towards the centroid: n . (p - c) sums to +316 but is negative for 65 %
+    # of the points, so "sum" keeps the normals outward and "majority" turns them inward.
+    rng = np.random.default_rng(0)
+    inner = rng.random(3000) < 0.65
+    theta = np.where(inner, rng.uniform(2 * np.pi / 3, 4 * np.pi / 3, 3000), rng.uniform(-2 * np.pi / 3, 2 * np.pi / 3, 3000))
+    phi = rng.uniform(0, 2 * np.pi, 3000)
+    ring = 1.0 + 0.5 * np.cos(theta)
+    points = np.column_stack([ring * np.cos(phi), ring * np.sin(phi), 0.5 * np.sin(theta)])
+    outward = np.column_stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), np.sin(theta)])
+    flips = np.where(rng.random(3000) < 0.5, -1.0, 1.0)[:, None]
+    by_sum = rc.orient_normals(points, outward * flips)
+    by_majority = rc.orient_normals(points, outward * flips, outward="majority")
+    assert by_sum.method == by_majority.method == "tangent-plane"
+    assert (np.einsum("ij,ij->i", by_sum.normals, outward) > 0.99).all()
+    assert (np.einsum("ij,ij->i", by_majority.normals, outward) < -0.99).all()
 
 
 # ----------------------------------------------------------------------------- mesh operations

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from puup.errors import InputError
+from puup.geometry import sample_farthest_points
 from training import data
 from training.data import (
     PatchSampler,
@@ -21,11 +22,10 @@ from training.data import (
     fps_subset_keys,
     has_consistent_winding,
     input_subset_keys,
-    normalize_mesh,
-    normalize_patch_pair,
+    normalise_mesh,
+    normalise_patch_pair,
     random_rotations,
     refine_triangles,
-    sample_farthest_points,
     sample_surface_points,
 )
 
@@ -99,22 +99,22 @@ def fps_violation(points: np.ndarray) -> float:
 # --- geometry -----------------------------------------------------------------------------------
 
 
-def test_normalize_mesh_hand_case():
+def test_normalise_mesh_hand_case():
     vertices = np.array([[0.0, 0, 0], [2, 0, 0], [2, 4, 0], [0, 4, 0], [1, 1, 0]])
-    result = normalize_mesh(vertices)
+    result = normalise_mesh(vertices)
     assert_close(result.centre, [1.0, 2.0, 0.0])
     assert result.scale == pytest.approx(math.sqrt(5))
     assert_close(np.linalg.norm(result.vertices, axis=1).max(), 1.0)
 
 
-def test_normalize_mesh_rejects_coincident_vertices():
+def test_normalise_mesh_rejects_coincident_vertices():
     with pytest.raises(ValueError, match="all 3 vertices coincide"):
-        normalize_mesh(np.ones((3, 3)))
+        normalise_mesh(np.ones((3, 3)))
 
 
-def test_normalize_mesh_rejects_bad_shape():
+def test_normalise_mesh_rejects_bad_shape():
     with pytest.raises(ValueError, match=r"shape \(N, 3\), got \(4, 2\)"):
-        normalize_mesh(np.zeros((4, 2)))
+        normalise_mesh(np.zeros((4, 2)))
 
 
 def test_sample_surface_points_is_uniform_by_area():
@@ -134,7 +134,7 @@ def test_sample_surface_points_is_uniform_by_area():
     ("n", "faces", "match"),
     [
         (0, np.array([[0, 1, 2]]), "n must be a positive integer, got 0"),
-        (5, np.array([[0, 1, 3]]), r"faces index outside \[0, 3\)"),
+        (5, np.array([[0, 1, 3]]), r"faces index vertices 0\.\.2, got 0\.\.3"),
         (5, np.zeros((0, 3), dtype=np.int64), "faces is empty"),
         (5, np.array([[0, 0, 0]]), "zero surface area"),
     ],
@@ -215,11 +215,12 @@ def test_find_geodesic_ball_rejects():
 
 def test_sample_farthest_points_order_and_rejects():
     points = np.random.default_rng(3).random((300, 3))
-    idx = data.sample_farthest_points(points, 300, start=0)
+    # training's call: exact FPS order of uncentred float32 coordinates (puup.geometry's)
+    idx = sample_farthest_points(points, 300, start=0, exact=True, centre=False)
     assert idx.dtype == np.int64 and idx[0] == 0 and sorted(idx.tolist()) == list(range(300))
     assert fps_violation(points[idx]) < 1e-6
-    with pytest.raises(ValueError, match=r"n must be in \[1, 300\], got 301"):
-        data.sample_farthest_points(points, 301)
+    with pytest.raises(ValueError, match=r"k must be in \[1, 300\], got 301"):
+        sample_farthest_points(points, 301, exact=True, centre=False)
 
 
 # --- patches ---------------------------------------------------------------------------------------
@@ -366,10 +367,10 @@ def test_patch_settings_json_is_canonical():
 # --- batches ---------------------------------------------------------------------------------------
 
 
-def test_normalize_patch_pair_hand_case():
+def test_normalise_patch_pair_hand_case():
     inputs = np.array([[[0.0, 0, 0], [2, 0, 0]]])
     gts = np.array([[[3.0, 0, 0], [1, 1, 0], [1, 0, 0]]])
-    pair = normalize_patch_pair(inputs, gts)
+    pair = normalise_patch_pair(inputs, gts)
     assert_close(pair.centroid, [[[1.0, 0, 0]]])
     assert_close(pair.radius, [[[1.0]]])
     assert_close(pair.inputs, [[[-1.0, 0, 0], [1, 0, 0]]])
@@ -384,9 +385,9 @@ def test_normalize_patch_pair_hand_case():
         (np.zeros((1, 4, 3)), np.zeros((1, 4, 3)), "degenerate"),
     ],
 )
-def test_normalize_patch_pair_rejects(inputs, gts, match):
+def test_normalise_patch_pair_rejects(inputs, gts, match):
     with pytest.raises(ValueError, match=match):
-        normalize_patch_pair(inputs, gts)
+        normalise_patch_pair(inputs, gts)
 
 
 def test_random_rotations_are_proper_and_spread():
@@ -418,7 +419,7 @@ def make_patches(count: int, n: int, seed: int = 0) -> np.ndarray:
         p = rng.standard_normal((4 * n, 3))
         p /= np.linalg.norm(p, axis=1, keepdims=True)
         cap = p[np.argsort(np.linalg.norm(p - p[0], axis=1))[:n]]
-        patches.append(data.normalize_points(cap))
+        patches.append(data.normalise_points(cap))
     return np.stack(patches).astype(np.float32)
 
 
@@ -457,7 +458,7 @@ def test_fps_subset_keys_rank_the_farthest_point_subset_first(patches):
     points = patches[0].astype(np.float64)
     keys = fps_subset_keys(points, 64, np.random.default_rng(3))
     start = int(np.random.default_rng(3).integers(len(points)))
-    expected = sample_farthest_points(points, 64, start=start)
+    expected = sample_farthest_points(points, 64, start=start, exact=True, centre=False)
     assert keys.shape == (256,) and np.isneginf(keys).sum() == 256 - 64
     assert np.array_equal(np.argsort(-keys, kind="stable")[:64], expected)
     with pytest.raises(ValueError, match=r"n must be in \[1, 256\], got 0"):

@@ -46,9 +46,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from puup.checks import check_mesh, check_points, check_shape
 from puup.errors import InputError
+from puup.geometry import bbox_unit_sphere, centroid_unit_sphere, sample_farthest_points
+from puup.io import MESH_SUFFIXES
 from puup.sampling import SurfaceSample, sample_surface_points  # noqa: F401 - part of this module's API
-from puup.sampling import check_mesh_arrays as _check_mesh
 from puup.sampling import corner_areas as _triangle_areas
 from puup.sampling import sample_in_triangles as _sample_in_triangles
 
@@ -113,7 +115,6 @@ MIN_RADIUS = 1e-12
 
 # Bump when the cache layout or the patch algorithm changes, so old caches are not reused.
 PATCH_CACHE_VERSION = 1
-MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl")
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,7 @@ class PatchSet(NamedTuple):
     from_cache: bool
 
 
-class NormalizedMesh(NamedTuple):
+class NormalisedMesh(NamedTuple):
     """A mesh normalised to the unit sphere about its bounding-box centre.
 
     ``vertices: (V, 3) float64`` equal to ``(original - centre) / scale``;
@@ -225,7 +226,7 @@ class Batch(NamedTuple):
     gts: np.ndarray
 
 
-class NormalizedPair(NamedTuple):
+class NormalisedPair(NamedTuple):
     """Input and gt patches normalised jointly, with what undoes it (all float64).
 
     ``inputs: (B, n, 3)``, ``gts: (B, m, 3)``; the inputs' ``centroid: (B, 1, 3)`` and
@@ -241,26 +242,18 @@ class NormalizedPair(NamedTuple):
 # --- geometry -----------------------------------------------------------------------------
 
 
-def _check_points(name: str, points: np.ndarray) -> None:
-    if not isinstance(points, np.ndarray):
-        raise TypeError(f"{name} must be a numpy array, got {type(points).__name__}")
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
-
-
-def normalize_mesh(vertices: np.ndarray) -> NormalizedMesh:
-    """Centre vertices at their bounding-box centre and scale the farthest vertex to distance 1.
+def normalise_mesh(vertices: np.ndarray) -> NormalisedMesh:
+    """Centre vertices at their bounding-box centre and scale the farthest vertex to distance 1
+    (`puup.geometry.bbox_unit_sphere`).
 
     ``vertices: (V, 3)`` any float dtype, converted to float64. Raises ValueError when all
     vertices coincide.
     """
-    _check_points("vertices", vertices)
-    vertices = np.asarray(vertices, dtype=np.float64)
-    centre = (vertices.max(axis=0) + vertices.min(axis=0)) / 2
-    scale = float(np.linalg.norm(vertices - centre, axis=1).max())
-    if not scale > MIN_RADIUS:
+    vertices = check_points(vertices, name="vertices", dtype=np.float64)
+    sphere = bbox_unit_sphere(vertices)
+    if not sphere.radius > MIN_RADIUS:
         raise ValueError(f"mesh is degenerate: all {len(vertices)} vertices coincide")
-    return NormalizedMesh((vertices - centre) / scale, centre, scale)
+    return NormalisedMesh(sphere.apply(vertices), sphere.centre, sphere.radius)
 
 
 def _face_normals(corners: np.ndarray) -> np.ndarray:
@@ -329,7 +322,7 @@ def find_geodesic_ball(
     from scipy.sparse.csgraph import dijkstra
     from scipy.spatial import cKDTree
 
-    _check_points("points", points)
+    check_points(points)
     if normals is not None and normals.shape != points.shape:
         raise ValueError(f"normals must have the shape of points {points.shape}, got {normals.shape}")
     if not 0 <= source < len(points):
@@ -352,36 +345,14 @@ def find_geodesic_ball(
     return GeodesicBall(inside.astype(np.int64), geodesic[inside])
 
 
-def sample_farthest_points(
-    points: np.ndarray, n: int, *, start: int = 0, bucket_height: int | None = None
-) -> np.ndarray:
-    """Farthest point sampling: ``(n,) int64`` indices into ``points (N, 3)``, in selection order from ``start``.
-
-    Points are converted to float32 for fpsample. With ``bucket_height`` the bucket
-    (kd-line) variant is used, which is faster for large N and gives the same kind of set.
-    """
-    import fpsample
-
-    _check_points("points", points)
-    if not 1 <= n <= len(points):
-        raise ValueError(f"n must be in [1, {len(points)}], got {n}")
-    pts = np.ascontiguousarray(points, dtype=np.float32)
-    if bucket_height is None:
-        idx = fpsample.fps_sampling(pts, n, start_idx=start)
-    else:
-        idx = fpsample.bucket_fps_kdline_sampling(pts, n, h=bucket_height, start_idx=start)
-    return np.asarray(idx, dtype=np.int64)
-
-
-def normalize_points(points: np.ndarray) -> np.ndarray:
-    """``points (N, 3)`` → float64 copy with centroid at the origin and farthest point at radius 1."""
-    _check_points("points", points)
-    points = np.asarray(points, dtype=np.float64)
-    centred = points - points.mean(axis=0)
-    radius = np.linalg.norm(centred, axis=1).max()
-    if not radius > MIN_RADIUS:
+def normalise_points(points: np.ndarray) -> np.ndarray:
+    """``points (N, 3)`` → float64 copy with centroid at the origin and farthest point at radius 1
+    (`puup.geometry.centroid_unit_sphere`)."""
+    points = check_points(points, dtype=np.float64)
+    sphere = centroid_unit_sphere(points)
+    if not sphere.radius > MIN_RADIUS:
         raise ValueError(f"points are degenerate: all {len(points)} coincide")
-    return centred / radius
+    return sphere.apply(points)
 
 
 # --- patch building -------------------------------------------------------------------------
@@ -399,9 +370,9 @@ class _PreparedMesh(NamedTuple):
 def _prepare_mesh(vertices: np.ndarray, faces: np.ndarray, settings: PatchSettings) -> _PreparedMesh:
     from scipy.spatial import cKDTree
 
-    _check_mesh(vertices, faces)
-    normalized = normalize_mesh(vertices)
-    corners = normalized.vertices[faces]
+    check_mesh(vertices, faces)
+    normalised = normalise_mesh(vertices)
+    corners = normalised.vertices[faces]
     areas = _triangle_areas(corners)
     if not areas.sum() > 0:
         raise ValueError("mesh has zero surface area")
@@ -443,7 +414,9 @@ def _extract_patch(mesh: _PreparedMesh, seed: np.ndarray, seed_tri: int, radius:
     if len(ball.index) < settings.gt_points:
         return None
     candidates = points[ball.index]  # ball.index is sorted, so the seed stays first
-    picked = sample_farthest_points(candidates, settings.gt_points, start=0, bucket_height=PATCH_FPS_BUCKET_HEIGHT)
+    picked = sample_farthest_points(
+        candidates, settings.gt_points, start=0, exact=False, bucket_height=PATCH_FPS_BUCKET_HEIGHT, centre=False
+    )
     return candidates[picked]
 
 
@@ -475,7 +448,7 @@ def build_mesh_patches(
         for _ in range(settings.max_radius_growths + 1):
             patch = _extract_patch(mesh, seed, int(seed_tri), float(radius), settings, rng)
             if patch is not None:
-                patches.append(normalize_points(patch).astype(np.float32))
+                patches.append(normalise_points(patch).astype(np.float32))
                 used.append(radius)
                 break
             radius *= settings.radius_growth
@@ -628,7 +601,7 @@ def build_patches(
 # --- batches ------------------------------------------------------------------------------------
 
 
-def normalize_patch_pair(inputs: np.ndarray, gts: np.ndarray) -> NormalizedPair:
+def normalise_patch_pair(inputs: np.ndarray, gts: np.ndarray) -> NormalisedPair:
     """Normalise input and gt patches jointly by the inputs' centroid and farthest-point radius.
 
     ``inputs: (B, n, 3)``, ``gts: (B, m, 3)`` float (computed in float64). This is the
@@ -636,18 +609,16 @@ def normalize_patch_pair(inputs: np.ndarray, gts: np.ndarray) -> NormalizedPair:
     the same frame. Returns float64 arrays plus ``centroid (B, 1, 3)`` and ``radius (B, 1, 1)``
     to undo it (``x * radius + centroid``).
     """
-    for name, arr in (("inputs", inputs), ("gts", gts)):
-        if not isinstance(arr, np.ndarray) or arr.ndim != 3 or arr.shape[2] != 3:
-            raise ValueError(f"{name} must have shape (B, N, 3), got {getattr(arr, 'shape', type(arr))}")
+    check_shape(inputs, ("B", "N", 3), name="inputs")
+    check_shape(gts, ("B", "N", 3), name="gts")
     if inputs.shape[0] != gts.shape[0]:
         raise ValueError(f"inputs and gts must have the same batch size, got {inputs.shape[0]} and {gts.shape[0]}")
     inputs = np.asarray(inputs, dtype=np.float64)
     gts = np.asarray(gts, dtype=np.float64)
-    centroid = inputs.mean(axis=1, keepdims=True)
-    radius = np.linalg.norm(inputs - centroid, axis=2).max(axis=1)[:, None, None]
-    if not np.all(radius > MIN_RADIUS):
+    sphere = centroid_unit_sphere(inputs)
+    if not np.all(sphere.radius > MIN_RADIUS):
         raise ValueError("an input patch is degenerate: all its points coincide")
-    return NormalizedPair((inputs - centroid) / radius, (gts - centroid) / radius, centroid, radius)
+    return NormalisedPair(sphere.apply(inputs), sphere.apply(gts), sphere.centre[:, None, :], sphere.radius[:, None, None])
 
 
 def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -692,7 +663,7 @@ def fps_subset_keys(points: np.ndarray, n: int, rng: np.random.Generator) -> np.
     if not 1 <= n <= len(points):
         raise ValueError(f"n must be in [1, {len(points)}], got {n!r}")
     keys = np.full(len(points), -np.inf)
-    order = sample_farthest_points(points, n, start=int(rng.integers(len(points))))
+    order = sample_farthest_points(points, n, start=int(rng.integers(len(points))), exact=True, centre=False)
     keys[order] = np.arange(n, 0, -1, dtype=np.float64)
     return keys
 
@@ -751,8 +722,7 @@ class PatchSampler:
     """
 
     def __init__(self, patches: np.ndarray, settings: SamplerSettings = SamplerSettings()):
-        if not isinstance(patches, np.ndarray) or patches.ndim != 3 or patches.shape[2] != 3:
-            raise ValueError(f"patches must have shape (P, N, 3), got {getattr(patches, 'shape', type(patches))}")
+        check_shape(patches, ("P", "N", 3), name="patches")
         if len(patches) == 0:
             raise ValueError("patches is empty; build patches from at least one mesh first")
         if patches.shape[1] % settings.rate:
@@ -769,7 +739,7 @@ class PatchSampler:
         order = np.argsort(-keys, axis=1, kind="stable")[:, : self.n_in]
         subsets = np.take_along_axis(gts, order[:, :, None], axis=1)
         for b in range(len(subsets)):
-            subsets[b] = subsets[b][sample_farthest_points(subsets[b], self.n_in, start=0)]
+            subsets[b] = subsets[b][sample_farthest_points(subsets[b], self.n_in, start=0, exact=True, centre=False)]
         return subsets
 
     def sample_batch(self, rng: np.random.Generator, batch_size: int) -> Batch:
@@ -814,7 +784,7 @@ class PatchSampler:
             sigma = rng.uniform(0, s.noise_max, size=(batch_size, 1, 1)) * (rng.random((batch_size, 1, 1)) < s.noise_fraction)
             unit = np.clip(rng.normal(0, 1, inputs.shape), -s.jitter_clip_sigmas, s.jitter_clip_sigmas)
             inputs = inputs + sigma * unit
-        pair = normalize_patch_pair(inputs, gts)
+        pair = normalise_patch_pair(inputs, gts)
         return Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))
 
     def validation_batches(self, batch_size: int, *, seed: int = VALIDATION_SEED) -> Iterator[Batch]:
@@ -830,5 +800,5 @@ class PatchSampler:
             keys = np.stack(
                 [input_subset_keys(g, np.random.default_rng([seed, start + i])) for i, g in enumerate(gts)]
             )
-            pair = normalize_patch_pair(self._inputs_from_keys(gts, keys), gts)
+            pair = normalise_patch_pair(self._inputs_from_keys(gts, keys), gts)
             yield Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))

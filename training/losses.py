@@ -27,6 +27,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from puup.checks import check_shape
+
 # Weight of the repulsion term in the total loss: the paper's alpha.
 REPULSION_WEIGHT = 0.01
 # Neighbours per point in the repulsion term: the paper's k.
@@ -49,18 +51,18 @@ class LossParts(NamedTuple):
     parts: dict[str, float]
 
 
-def _check_points(name: str, points) -> None:
+def _check_tensor_points(name: str, points) -> None:
+    """A (B, M >= 1, 3) torch tensor; the shape rule is puup.checks.check_shape."""
     if not isinstance(points, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(points).__name__}")
-    if points.ndim != 3 or points.shape[2] != 3:
-        raise ValueError(f"{name} must have shape (B, M, 3), got {tuple(points.shape)}")
+    check_shape(points, ("B", "M", 3), name=name)
     if points.shape[1] == 0:
         raise ValueError(f"{name} has no points: shape {tuple(points.shape)}")
 
 
 def _check_pair(pred, gt, *, same_size: bool) -> None:
-    _check_points("pred", pred)
-    _check_points("gt", gt)
+    _check_tensor_points("pred", pred)
+    _check_tensor_points("gt", gt)
     if pred.shape[0] != gt.shape[0]:
         raise ValueError(f"pred and gt must have the same batch size, got {pred.shape[0]} and {gt.shape[0]}")
     if same_size and pred.shape[1] != gt.shape[1]:
@@ -96,9 +98,8 @@ def emd_matching(pred: np.ndarray, gt: np.ndarray, *, workers: int = EMD_WORKERS
     from scipy.spatial.distance import cdist
 
     pred, gt = _to_numpy(pred), _to_numpy(gt)
-    for name, arr in (("pred", pred), ("gt", gt)):
-        if arr.ndim != 3 or arr.shape[2] != 3:
-            raise ValueError(f"{name} must have shape (B, M, 3), got {arr.shape}")
+    check_shape(pred, ("B", "M", 3), name="pred")
+    check_shape(gt, ("B", "M", 3), name="gt")
     if pred.shape != gt.shape:
         raise ValueError(f"pred and gt must have the same shape for EMD, got {pred.shape} and {gt.shape}")
     if not isinstance(workers, int) or workers < 1:
@@ -201,7 +202,7 @@ def repulsion_loss(pred: torch.Tensor, *, k: int = REPULSION_NEIGHBOURS, h: floa
     ``pred: (B, M, 3)`` float tensor; ``k`` nearest other points per point (found without
     gradient); ``h`` in the units of pred. Returns a scalar tensor <= 0.
     """
-    _check_points("pred", pred)
+    _check_tensor_points("pred", pred)
     if not h > 0:
         raise ValueError(f"h must be > 0, got {h!r}")
     neighbours = _gather_neighbours(pred, knn_indices(pred, k))
@@ -211,7 +212,7 @@ def repulsion_loss(pred: torch.Tensor, *, k: int = REPULSION_NEIGHBOURS, h: floa
 
 def repulsion_loss_naive(pred: torch.Tensor, *, k: int = REPULSION_NEIGHBOURS, h: float = REPULSION_H) -> torch.Tensor:
     """Reference for :func:`repulsion_loss`: dense pairwise distances and torch.topk (O(M^2) memory)."""
-    _check_points("pred", pred)
+    _check_tensor_points("pred", pred)
     r2 = ((pred[:, :, None, :] - pred[:, None, :, :]) ** 2).sum(-1)
     eye = torch.eye(pred.shape[1], dtype=torch.bool, device=pred.device)
     r2 = r2.masked_fill(eye, float("inf"))

@@ -1,0 +1,199 @@
+import numpy as np
+import pytest
+
+from conftest import assert_close
+from puup import refine as R
+from puup.geometry import knn_points
+
+
+# --- project_to_surface ----------------------------------------------------------------
+
+
+def _sphere(n: int, seed: int) -> np.ndarray:
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def test_project_to_surface_matches_naive_reference():
+    points, queries = _sphere(2000, 0), _sphere(300, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (300, 1))
+    fast = R.project_to_surface(queries, points)
+    naive = R.project_to_surface_naive(queries, points)
+    np.testing.assert_allclose(fast, naive, atol=1e-7)
+
+
+def test_project_to_surface_lands_on_a_plane_exactly():
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
+    queries = np.column_stack([rng.uniform(-0.5, 0.5, (50, 2)), rng.uniform(-0.01, 0.01, 50)])
+    out = R.project_to_surface(queries, points)
+    assert np.abs(out[:, 2]).max() < 1e-12
+    np.testing.assert_allclose(out[:, :2], queries[:, :2], atol=1e-12)  # moves along the normal only
+
+
+def test_project_to_surface_pulls_noisy_points_onto_a_sphere():
+    points = _sphere(3000, 0)
+    queries = _sphere(500, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (500, 1))
+    before = np.abs(np.linalg.norm(queries, axis=1) - 1).mean()
+    after = np.abs(np.linalg.norm(R.project_to_surface(queries, points), axis=1) - 1).mean()
+    assert before > 5e-3 and after < 1e-4  # measured 9.8e-3 -> 3.6e-6
+
+
+def test_project_to_surface_clamps_the_move():
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
+    queries = np.array([[0.0, 0.0, 0.5]])
+    nearest = np.linalg.norm(points - queries[0], axis=1).min()
+    out = R.project_to_surface(queries, points, max_move=0.1)
+    assert out[0, 2] == pytest.approx(0.5 - 0.1 * nearest, abs=1e-12)
+    assert np.array_equal(R.project_to_surface(queries, points, max_move=0.0), queries)
+
+
+def test_project_to_surface_is_independent_of_chunk_and_workers():
+    points, queries = _sphere(1000, 0), _sphere(257, 1) * 1.01
+    a = R.project_to_surface(queries, points)
+    assert np.array_equal(a, R.project_to_surface(queries, points, chunk=10, workers=1))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"k": 5}, r"k must be an int in \[6, 100\] \(a quadric has 6 coefficients\), got 5"),
+        ({"k": 101}, r"k must be an int in \[6, 100\]"),
+        ({"max_move": -1.0}, "max_move must be >= 0, got -1.0"),
+        ({"max_residual": -0.5}, "max_residual must be >= 0, got -0.5"),
+        ({"chunk": 0}, "chunk must be >= 1, got 0"),
+    ],
+)
+def test_project_to_surface_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        R.project_to_surface(_sphere(10, 1), _sphere(100, 0), **kwargs)
+
+
+def test_project_to_surface_rejects_bad_shapes():
+    with pytest.raises(ValueError, match=r"queries must have shape \(N, 3\), got \(4, 2\)"):
+        R.project_to_surface(np.zeros((4, 2)), _sphere(100, 0))
+
+
+def _grid_plane(n_side: int) -> np.ndarray:
+    """(n_side^2, 3) points of a unit-spaced square grid on z = 0."""
+    x, y = np.meshgrid(np.arange(n_side, dtype=np.float64), np.arange(n_side, dtype=np.float64))
+    return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+def test_spread_points_matches_naive_reference():
+    rng = np.random.default_rng(0)
+    points = _sphere(300, 0)
+    queries = np.repeat(points, 4, axis=0) + rng.normal(scale=0.02, size=(1200, 3))
+    fast = R.spread_points(queries, points, rate=4, iters=3)  # lists rebuilt at iterations 0 and 2
+    naive = R.spread_points_naive(queries, points, rate=4, iters=3)
+    np.testing.assert_allclose(fast, naive, atol=1e-12)
+    every = R.spread_points(queries, points, rate=4, iters=3, refresh=1)
+    np.testing.assert_allclose(every, R.spread_points_naive(queries, points, rate=4, iters=3, refresh=1), atol=1e-12)
+    assert not np.array_equal(every, fast)  # the refresh interval matters, and both are checked
+    assert np.abs(fast - queries).max() > 1e-3  # it did move points
+
+
+def test_spread_points_hand_case_pushes_a_close_pair_apart():
+    # Grid spacing 1, density_k 4: r_4 = 1 at interior points, density 4 / pi; rate 1 and
+    # spacing 1 give target sqrt(pi / 4) = 0.886. Two new points 0.2 apart, far from the
+    # others, each move by step * 0.5 * (0.886 - 0.2) away from the other.
+    points = _grid_plane(9)
+    pair = np.array([[4.4, 4.5, 0.0], [4.6, 4.5, 0.0]])
+    others = points[np.linalg.norm(points[:, :2] - [4.5, 4.5], axis=1) > 2.5] + [0.0, 0.0, 0.0]
+    queries = np.concatenate([pair, others])
+    out = R.spread_points(queries, points, rate=1, iters=1, step=1.0, spacing=1.0, k=1, density_k=4)
+    shift = 0.5 * (np.sqrt(np.pi / 4) - 0.2)
+    assert_close(out[:2], pair + [[-shift, 0, 0], [shift, 0, 0]], atol=1e-12)
+
+
+def test_spread_points_evens_out_a_clumped_plane():
+    rng = np.random.default_rng(1)
+    points = _grid_plane(30)
+    queries = np.repeat(points, 4, axis=0) + np.column_stack([rng.normal(scale=0.15, size=(3600, 2)), np.zeros(3600)])
+    inner = lambda p: p[(np.abs(p[:, :2] - 14.5) < 10).all(axis=1)]  # away from the rim
+    before = knn_points(queries, inner(queries), 2).dists[:, 1]
+    out = R.spread_points(queries, points, rate=4)
+    after = knn_points(out, inner(out), 2).dists[:, 1]
+    assert np.abs(out[:, 2]).max() == 0.0  # in-plane neighbours push in the plane
+    assert np.percentile(before, 10) < 0.15 and np.percentile(after, 10) > 0.3  # measured 0.08 -> 0.35
+    assert np.array_equal(out, R.spread_points(queries, points, rate=4, workers=1))
+    assert np.array_equal(out, R.spread_points(queries, points, rate=4, chunk=1000, workers=2))
+    assert np.array_equal(R.spread_points(queries, points, rate=4, iters=0), queries)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"rate": 0}, "rate, step and spacing must be > 0, got 0, 0.7, 1.1"),
+        ({"rate": 4, "iters": -1}, "iters must be >= 0, chunk and refresh >= 1, got -1, 16384, 2"),
+        ({"rate": 4, "chunk": 0}, "iters must be >= 0, chunk and refresh >= 1, got 4, 0, 2"),
+        ({"rate": 4, "refresh": 0}, "iters must be >= 0, chunk and refresh >= 1, got 4, 16384, 0"),
+        ({"rate": 4, "k": 40}, r"k must be in \[1, 39\] and density_k in \[1, 99\], got 40, 10"),
+    ],
+)
+def test_spread_points_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        R.spread_points(_sphere(40, 1), _sphere(100, 0), **kwargs)
+
+
+def test_clamp_to_inputs_pulls_back_points_past_an_edge_and_keeps_inner_ones():
+    points = _grid_plane(5)  # x, y in 0..4
+    queries = np.array([
+        [2.3, 2.4, 0.0],   # inside: unchanged
+        [4.6, 2.0, 0.0],   # 0.6 past the x = 4 edge, nearest (4, 2): no neighbour further in +x
+        [4.3, 2.3, 0.0],   # past the edge diagonally: the +y neighbour (4, 3) reaches 1 * 0.707
+        [-0.2, -0.2, 0.0],  # past a corner: back to (0, 0)
+    ])
+    out = R.clamp_to_inputs(queries, points)
+    assert_close(out[0], queries[0])
+    assert_close(out[1], [4.0, 2.0, 0.0], atol=1e-12)
+    assert_close(out[2], queries[2], atol=1e-12)  # reach 0.707 > its 0.42 offset: inside the span
+    assert_close(out[3], [0.0, 0.0, 0.0], atol=1e-12)
+    assert_close(out, R.clamp_to_inputs_naive(queries, points), atol=1e-12)
+
+
+def test_clamp_to_inputs_matches_naive_reference_on_a_sphere_cap():
+    rng = np.random.default_rng(3)
+    cap = _sphere(3000, 0)
+    cap = cap[cap[:, 2] > 0.3]  # an open surface with a rim
+    queries = cap[rng.integers(len(cap), size=400)] * 1.01 + rng.normal(scale=0.05, size=(400, 3))
+    out = R.clamp_to_inputs(queries, cap)
+    assert_close(out, R.clamp_to_inputs_naive(queries, cap), atol=1e-12)
+    assert np.array_equal(out, R.clamp_to_inputs(queries, cap, chunk=37, workers=2))
+    past = lambda p: (0.3 - p[:, 2]).max()  # furthest reach past the rim
+    assert past(queries) > 0.05 and past(out) < 0.03  # measured 0.064 -> 0.024 (input spacing ~0.065)
+
+
+def test_clamp_to_inputs_rejects_bad_k():
+    with pytest.raises(ValueError, match=r"k must be in \[1, 9\] and chunk >= 1, got 10, 16384"):
+        R.clamp_to_inputs(_sphere(5, 1), _sphere(10, 0), k=10)
+
+
+def test_project_to_surface_leaves_points_between_two_sheets_alone():
+    # 10 neighbours on a unit ring, alternately on z = 0 and z = 0.6 (the two sides of a thin
+    # part): no quadric over (x, y) follows a 5-fold zig-zag, the fit's weighted RMS residual
+    # is between 0.25 and 0.28 (in units of d_10), over 0.2, and the query must stay where it is
+    angles = np.arange(10) * np.pi / 5
+    points = np.column_stack([np.cos(angles), np.sin(angles), np.where(np.arange(10) % 2, 0.6, 0.0)])
+    queries = np.array([[0.0, 0.0, 0.45]])
+    assert np.array_equal(R.project_to_surface(queries, points), queries)
+    assert np.array_equal(R.project_to_surface_naive(queries, points), queries)
+    assert np.array_equal(R.project_to_surface(queries, points, max_residual=0.25), queries)
+    moved = R.project_to_surface(queries, points, max_residual=0.28)
+    assert 0.3 < moved[0, 2] < 0.35  # measured 0.3446: towards the middle of the two sheets
+    assert_close(moved, R.project_to_surface_naive(queries, points, max_residual=0.28), atol=1e-7)
+    flat = points * [1, 1, 0]  # one sheet: fits exactly, the gate never triggers
+    assert R.project_to_surface(queries, flat)[0, 2] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(500, 10, 3)) * rng.uniform(0.01, 1, (500, 1, 3))
+    cov = np.matmul(x.transpose(0, 2, 1), x)
+    line = np.outer(np.linspace(-1, 1, 10), [1.0, 2.0, 2.0])[None]  # collinear: repeated zero eigenvalue
+    cov = np.concatenate([cov, np.matmul(line.transpose(0, 2, 1), line), np.zeros((1, 3, 3))])
+    frames = R._normal_frames(cov)
+    assert_close(np.matmul(frames.transpose(0, 2, 1), frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
+    _, vecs = np.linalg.eigh(cov[:500])
+    assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
+    assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line

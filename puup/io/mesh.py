@@ -15,6 +15,7 @@ from typing import BinaryIO, NamedTuple
 import numpy as np
 
 from puup.errors import InputError
+from puup.checks import check_mesh
 from puup.io._atomic import check_output_target, write_atomically
 from puup.io.ply import count_ply_faces
 
@@ -114,21 +115,6 @@ def _stl_mesh_writer(vertices: np.ndarray, faces: np.ndarray) -> Callable[[Binar
     return write
 
 
-def _check_mesh_arrays(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``vertices`` (V, 3) -> float64 and ``faces`` (F, 3) -> int64 indices, or ValueError."""
-    vertices = np.asarray(vertices)
-    faces = np.asarray(faces)
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must have shape (V, 3), got {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
-    if len(faces) and not np.issubdtype(faces.dtype, np.integer):
-        raise TypeError(f"faces must be integer indices, got dtype {faces.dtype}")
-    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
-        raise ValueError(f"faces index vertices 0..{len(vertices) - 1}, got {faces.min()}..{faces.max()}")
-    return vertices.astype(np.float64, copy=False), faces.astype(np.int64, copy=False)
-
-
 # Suffix → mesh format. PLY faces are counted from the header alone (no body is read).
 MESH_FORMATS = {
     ".off": MeshFormat("off", _read_open3d_mesh, None, _count_open3d_faces),
@@ -203,7 +189,7 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, for
     Raises InputError for a bad target (see `check_mesh_output`), ValueError for bad arrays.
     """
     path = check_mesh_output(path, force=force)
-    vertices, faces = _check_mesh_arrays(vertices, faces)
+    vertices, faces = check_mesh(vertices, faces, allow_empty=True)
     if len(faces) == 0:
         raise ValueError("faces is empty: there is no mesh to write")
     if not np.isfinite(vertices).all():

@@ -126,7 +126,7 @@ def estimate_normals(points: np.ndarray, *, k: int = NORMAL_K) -> np.ndarray:
     """Unit normals estimated from the points alone: ``(N, 3) float64``.
 
     puup reconstruct's pipeline with the baselines' settings: PCA over the ``k`` nearest
-    neighbours at any distance (``puup.reconstruct.estimate_normals`` with
+    neighbours at any distance (``puup.meshing.estimate_normals`` with
     ``radius_spacings=None``), oriented consistently by propagation over the
     ``k``-neighbour tangent-plane graph, then all flipped if most point towards the
     centroid (``orient_normals(..., outward="majority")``; outward for closed shapes).

@@ -1,7 +1,7 @@
 """Refinement of the network's outputs: surface projection, spreading, clamping.
 
 The network's new points lie near, not on, the surface of the input, and clump where
-several patches overlap. Before each pass's FPS merge, `puup.upsample.upsample_pass`
+several patches overlap. Before each pass's FPS merge, `puup.pipeline.upsample_pass`
 refines them in this order (``refine=True``, the default):
 
 1. `project_to_surface`: each new point moves onto a quadric fitted to its nearest
@@ -60,8 +60,13 @@ def _normal_frames(cov: np.ndarray) -> np.ndarray:
     return np.stack([normal, t1, np.cross(normal, t1)], axis=2)
 
 
-def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float, max_residual: float) -> np.ndarray:
+def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: float, max_residual: float,
+                        *, move_limit: float | None = None, residual_limit: float | None = None) -> np.ndarray:
     """Vectorised core of project_to_surface for M queries: q (M, 3), nb (M, k, 3), d (M, k).
+
+    max_move and max_residual are relative (units of the nearest and the k-th neighbour's
+    distance); move_limit and residual_limit, when given, replace them with absolute
+    distances (denoise_points: multiples of the cloud's estimated noise).
 
     Weighted sums are batched matrix products of sqrt(w)-scaled rows (numpy's matmul is
     3-4x faster here than the equivalent three-operand einsum)."""
@@ -86,8 +91,9 @@ def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: 
     coef = coef[..., 0]
     qz, qy, qx = np.matmul(((q - centre) / h)[:, None, :], vecs)[:, 0].T
     height = coef[:, 0] * qx * qx + coef[:, 1] * qx * qy + coef[:, 2] * qy * qy + coef[:, 3] * qx + coef[:, 4] * qy + coef[:, 5]
-    limit = max_move * d[:, 0]
-    move = np.where(residual > max_residual, 0.0, np.clip((height - qz) * h[:, 0], -limit, limit))
+    limit = max_move * d[:, 0] if move_limit is None else move_limit
+    rejected = residual > max_residual if residual_limit is None else residual * h[:, 0] > residual_limit
+    move = np.where(rejected, 0.0, np.clip((height - qz) * h[:, 0], -limit, limit))
     return q + move[:, None] * vecs[:, :, 0]
 
 

@@ -55,6 +55,8 @@ class Upsampled:
     device: str
     refine: bool
     spread: int
+    noise_ratio: float | None = None
+    denoise_k: int = 0
     source: Any = field(default=None, repr=False)
 
     def to_open3d(self):
@@ -75,6 +77,7 @@ class Upsampled:
             "input_points": self.input_points, "dropped_nonfinite": self.dropped_nonfinite,
             "output_points": len(self.points), "rate": self.rate, "model": str(self.model), "precision": self.precision,
             "refine": self.refine, "spread": self.spread if self.refine else 0, "device": self.device,
+            "noise_ratio": self.noise_ratio, "denoise_k": self.denoise_k,
             "seconds": self.seconds, "passes": [vars(p) for p in self.passes], "attributes": sorted(self.attributes),
         }  # fmt: skip
 
@@ -191,6 +194,7 @@ class Upsampler:
         seed: int = defaults.SEED,
         refine: bool = True,
         spread: int = defaults.SPREAD_ITERS,
+        denoise: str | int = "off",
         carry_attributes: bool = True,
         on_pass: Callable[[int, int, int], None] | None = None,
         on_batch: Callable[[int, int], None] | None = None,
@@ -200,7 +204,9 @@ class Upsampler:
         rate: total factor, any real >= 1 [default: model rate ** iters]; iters: passes,
         each feeding the next [default: the fewest reaching rate]; seed: FPS start points,
         same seed same output bit for bit; refine/spread: the refinement after the network
-        (puup.pipeline.upsample_pass); carry_attributes: give new points the colours,
+        (puup.pipeline.upsample_pass); denoise: "auto" (denoise a noisy input first, as
+        estimated from its own local fits), "off", or a neighbour count (puup.pipeline.upsample_points);
+        carry_attributes: give new points the colours,
         intensity and normals of their nearest input point. on_pass(i, n, n_in) and
         on_batch(done, total) report progress.
         """
@@ -211,12 +217,13 @@ class Upsampler:
         t0 = time.perf_counter()
         cloud = as_point_cloud(data)
         result = upsample_points(cloud.points, self.model, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread,
-                                 on_pass=on_pass, on_batch=on_batch)
+                                 denoise=denoise, on_pass=on_pass, on_batch=on_batch)
         attributes = carry(cloud.points, cloud.attributes, result.points) if carry_attributes else {}
         total = rate if rate is not None else result.rate
         return Upsampled(
             result.points, attributes, float(total), result.passes, len(cloud.points), cloud.n_dropped,
             time.perf_counter() - t0, self.model.path, self.model.info.precision, self.model.device, refine, spread,
+            noise_ratio=None if result.noise is None else float(result.noise.ratio), denoise_k=result.denoise_k,
             source=getattr(cloud, "source", None),
         )
 

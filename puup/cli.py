@@ -160,6 +160,11 @@ def upsample(
         defaults.SPREAD_ITERS, "--spread", min=0, help="Iterations of the spreading step of --refine; 0 = project only.",
         rich_help_panel=MODEL_PANEL,
     ),
+    denoise: str = typer.Option(
+        "off", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, move "
+        "it onto wider fits before the network sees it; off; or a neighbour count K to always denoise with K.",
+        rich_help_panel=MODEL_PANEL,
+    ),
     output: Optional[Path] = typer.Option(
         None, "--output", "-o", help="Output file; the extension picks the format \\[default: INPUT_x<rate> beside the input].",
         rich_help_panel=OUTPUT_PANEL, show_default=False,
@@ -185,6 +190,11 @@ def upsample(
     from puup.api import Upsampler
 
     with handle_errors(verbose):
+        if denoise not in ("auto", "off"):
+            try:
+                denoise = int(denoise)
+            except ValueError:
+                raise InputError(f"--denoise must be auto, off or a neighbour count, got {denoise!r}") from None
         up = Upsampler(model, precision=precision, threads=threads, device=device)
         out = up.check_output(input, output, rate=rate, iters=iters, force=force)
         if reconstruct:
@@ -205,12 +215,15 @@ def upsample(
 
         try:
             done = up.upsample_file(input, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
-                                    refine=refine, spread=spread, on_pass=on_pass, on_batch=on_batch)
+                                    refine=refine, spread=spread, denoise=denoise, on_pass=on_pass, on_batch=on_batch)
         finally:
             if progress is not None:
                 progress.stop()
         if done.result.dropped_nonfinite and not quiet:
             warn(f"dropped {done.result.dropped_nonfinite:,} points with non-finite coordinates")
+        if done.result.denoise_k and not quiet:
+            say(f"Noisy input (noise ratio {done.result.noise_ratio:.3f}): denoised with {done.result.denoise_k}-neighbour "
+                "fits before upsampling (--denoise off to keep it as it is)")
         if as_json:
             print_json(done.as_dict())
         else:

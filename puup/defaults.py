@@ -29,6 +29,31 @@ REFINE_MAX_RESIDUAL = 0.2
 # New points projected per chunk (one chunk per core at a time): ~40 MB of working arrays each; 65,536 cost
 # 100-200 MB more peak RSS on the scans and was no faster.
 REFINE_CHUNK = 16384
+# Noise estimate of the input (refine.estimate_noise): neighbours of the quadric each sampled point is compared
+# with (the refinement's own 10), and how many points are sampled (seeded; all of a smaller cloud).
+NOISE_NEIGHBOURS = 10
+NOISE_SAMPLE = 4000
+# The quantile of the points' offsets from their fits that measures the noise: the best-fitting tenth. Median
+# offsets also grow on thin parts and creases (the clean turbine train mesh: median 0.58 spacings, as much as 1 %
+# noise elsewhere); its 10th percentile stays 0.03 while 0.5 % noise lifts every train mesh to 0.04-0.09.
+NOISE_QUANTILE = 0.1
+# The 10th percentile of |N(0, sigma^2)| in units of sigma: turns that quantile into a noise sigma.
+NOISE_QUANTILE_PER_SIGMA = 0.126
+# Noise ratio (that quantile / median spacing) above which the input is denoised before the network sees it.
+# Train meshes, 2048 Poisson-disk points: clean 0.000-0.007 (turbine 0.031), 0.25 % noise 0.02-0.04 (0.10),
+# 0.5 % 0.04-0.09, 1 % 0.08-0.13. Real scans: bunny 0.004, autzen 0.013, table scene 0.009, hippo 0.026, milk 0.040.
+NOISE_THRESHOLD = 0.04
+# Neighbours of the denoising fit: DENOISE_SCALE x the noise ratio, clipped to [MIN, MAX]. Chosen on 6 train
+# meshes (every 4th from the second), 2048 -> 8192 (docs/benchmarks.md): CD x1e-3 at 0.5 % / 1 % noise
+# 0.428 / 0.660 at scale 200, 0.344 / 0.613 at 300, 0.401 / 0.671 at 450 (no denoising: 0.444 / 1.165).
+DENOISE_SCALE = 300.0
+DENOISE_MIN_NEIGHBOURS = 12
+DENOISE_MAX_NEIGHBOURS = 64
+# Largest move of a denoised point, in estimated noise sigmas: a fit across a thin part cannot drag points far.
+DENOISE_MOVE_SIGMAS = 3.0
+# Weighted RMS residual of the denoising fit, in noise sigmas, above which a point stays: its neighbours are more
+# than one noisy sheet (thin parts, creases).
+DENOISE_RESIDUAL_SIGMAS = 1.5
 # Spreading between two projections (refine.spread_points): iterations of the spring step that pushes apart new
 # points closer than the target spacing. The network leaves clumps (on the ball mesh the 10th percentile of
 # nearest-neighbour distances is 0.3 x an even sampling's), and the holes beside them cost Chamfer distance.

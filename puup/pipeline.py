@@ -14,7 +14,7 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import clamp_to_inputs, project_to_surface, spread_points
+from puup.refine import clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, project_to_surface, spread_points
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -49,11 +49,17 @@ class PassStats:
 
 @dataclass
 class UpsampleResult:
-    """``points (M, 3) float64`` and what each pass did."""
+    """``points (M, 3) float64`` and what each pass did; ``noise``: the input's estimated
+    noise (refine.NoiseEstimate; None with denoise="off"), ``denoise_k``: the neighbours
+    of the denoising fit applied to the input before the first pass (0: none),
+    ``denoise_s``: the seconds both took."""
 
     points: np.ndarray
     rate: float
     passes: list[PassStats] = field(default_factory=list)
+    noise: object = None
+    denoise_k: int = 0
+    denoise_s: float = 0.0
 
 
 def plan_passes(n: int, model_rate: int, *, rate: float | None = None, iters: int | None = None) -> list[PassPlan]:
@@ -172,14 +178,19 @@ def upsample_points(
     batch_size: int = defaults.BATCH_SIZE,
     refine: bool = True,
     spread: int = defaults.SPREAD_ITERS,
+    denoise: str | int = "off",
     on_pass: Callable[[int, int, int], None] | None = None,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> UpsampleResult:
     """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
 
     seed picks the first FPS seed of each pass, so the same input, seed and model give
-    the same output bit for bit. refine, spread: see upsample_pass. on_pass(i, n_passes, n_patches_estimate) announces each pass.
-    Raises InputError for fewer than defaults.MIN_POINTS points.
+    the same output bit for bit. refine, spread: see upsample_pass. denoise: "auto"
+    estimates the input's noise (refine.estimate_noise) and, above
+    defaults.NOISE_THRESHOLD, moves the input onto wider local fits first
+    (refine.denoise_points with refine.denoise_neighbours' k); "off" never; an int k
+    always denoises with k neighbours. on_pass(i, n_passes, n_patches_estimate)
+    announces each pass. Raises InputError for fewer than defaults.MIN_POINTS points.
     """
     check_points(points)
     n = len(points)
@@ -187,10 +198,21 @@ def upsample_points(
         raise InputError(f"the cloud has {n} finite points; puup needs at least {defaults.MIN_POINTS}")
     if np.ptp(points, axis=0).max() <= defaults.MIN_PATCH_RADIUS:
         raise InputError("all points are at one location; there is no surface to upsample")
+    if denoise not in ("auto", "off") and (isinstance(denoise, bool) or not isinstance(denoise, (int, np.integer))
+                                           or not 6 <= denoise < n):
+        raise InputError(f"{{denoise}} must be auto, off or a neighbour count in [6, {n - 1}], got {denoise!r}",
+                         params=["denoise"])
     plans = plan_passes(n, model.rate, rate=rate, iters=iters)
     rng = np.random.default_rng(seed)
     result = UpsampleResult(points, float(rate if rate is not None else plans[-1].n_out / n))
     current = points
+    if denoise != "off" and n > defaults.NOISE_NEIGHBOURS:
+        t0 = time.perf_counter()
+        result.noise = estimate_noise(points)
+        result.denoise_k = denoise_neighbours(result.noise) if denoise == "auto" else int(denoise)
+        if result.denoise_k:
+            current = denoise_points(points, k=min(result.denoise_k, n - 1), sigma=result.noise.sigma)
+        result.denoise_s = time.perf_counter() - t0
     for i, plan in enumerate(plans):
         if on_pass is not None:
             on_pass(i, len(plans), plan.n_in)

@@ -21,6 +21,7 @@ are in `puup.defaults` (REFINE_*, SPREAD_*, CLAMP_NEIGHBOURS).
 from __future__ import annotations
 
 import os
+from typing import NamedTuple
 
 import numpy as np
 
@@ -350,4 +351,122 @@ def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = d
             continue
         limit = max(0.0, float(((pts[around] - pts[p]) @ (offset / dist)).max()))
         out[m] = pts[p] + offset * min(1.0, limit / dist)
+    return out
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+class NoiseEstimate(NamedTuple):
+    """How noisy a cloud is, from its own local fits (`estimate_noise`).
+
+    ratio: the ``NOISE_QUANTILE`` quantile of the points' distances to quadrics fitted to
+    their neighbours, over the median nearest-neighbour spacing (clean mesh samples:
+    0.00-0.03; 0.5 % noise of the bounding-box diagonal on 2,048 points: 0.04-0.09).
+    sigma: the noise's standard deviation that quantile implies for Gaussian noise, in
+    the cloud's units. spacing: the median nearest-neighbour distance, in its units.
+    """
+
+    ratio: float
+    sigma: float
+    spacing: float
+
+
+def _fit_offsets(queries: np.ndarray, points: np.ndarray, tree, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """For queries that are rows of points: distance (M,) of each to the quadric fitted to its
+    k nearest other points, and its nearest-neighbour distance (M,)."""
+    d, i = tree.query(queries, k=k + 1, workers=1)
+    fitted = _quadric_projection(queries, points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=np.inf, residual_limit=np.inf)
+    return np.linalg.norm(fitted - queries, axis=1), d[:, 1]
+
+
+def estimate_noise(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOURS, sample: int = defaults.NOISE_SAMPLE,
+                   seed: int = defaults.SEED) -> NoiseEstimate:
+    """Estimate the noise of a cloud from its own local quadric fits.
+
+    Each of ``sample`` points (drawn without replacement by ``default_rng(seed)``; all of
+    them for smaller clouds) is compared with the quadric fitted to its ``k`` nearest
+    other points. Noise moves every point, so even the best-fitting tenth of the points
+    sits off its fit; on a clean sample that tenth fits almost exactly, while thin parts
+    and creases (which also leave large offsets) touch only some points. points: (N, 3)
+    float64, N > k. Returns a `NoiseEstimate`.
+    """
+    points = check_points(points, dtype=np.float64, finite=True)
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 6 <= k < len(points):
+        raise ValueError(f"k must be an int in [6, {len(points) - 1}] (a quadric has 6 coefficients), got {k!r}")
+    if isinstance(sample, bool) or not isinstance(sample, (int, np.integer)) or sample < 1:
+        raise ValueError(f"sample must be an int >= 1, got {sample!r}")
+    from scipy.spatial import cKDTree
+
+    rows = np.arange(len(points)) if len(points) <= sample else np.sort(
+        np.random.default_rng(seed).choice(len(points), size=sample, replace=False))
+    offsets, nearest = _fit_offsets(points[rows], points, cKDTree(points), int(k))
+    spacing = float(np.median(nearest))
+    low = float(np.quantile(offsets, defaults.NOISE_QUANTILE))
+    return NoiseEstimate(low / spacing if spacing > 0 else 0.0, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
+
+
+def estimate_noise_naive(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOURS) -> NoiseEstimate:
+    """Reference for estimate_noise on every point (sample >= N): brute-force neighbours,
+    the projection of project_to_surface_naive with no move or residual limit."""
+    points = np.asarray(points, np.float64)
+    offsets, nearest = np.empty(len(points)), np.empty(len(points))
+    for m, q in enumerate(points):
+        dist = np.linalg.norm(points - q, axis=1)
+        order = np.argsort(dist, kind="stable")[1 : k + 1]
+        nearest[m] = dist[order[0]]
+        fitted = project_to_surface_naive(q[None], points[order], k=k, max_move=np.inf, max_residual=np.inf)[0]
+        offsets[m] = np.linalg.norm(fitted - q)
+    spacing = float(np.median(nearest))
+    low = float(np.quantile(offsets, defaults.NOISE_QUANTILE))
+    return NoiseEstimate(low / spacing, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
+
+
+def denoise_neighbours(noise: NoiseEstimate) -> int:
+    """How many neighbours `denoise_points` fits to for a cloud of this noise: 0 (leave the
+    cloud as it is) up to ``NOISE_THRESHOLD``, then ``DENOISE_SCALE x ratio`` within
+    ``[DENOISE_MIN_NEIGHBOURS, DENOISE_MAX_NEIGHBOURS]``: more noise, wider fits."""
+    if not noise.ratio > defaults.NOISE_THRESHOLD:
+        return 0
+    return int(np.clip(round(defaults.DENOISE_SCALE * noise.ratio), defaults.DENOISE_MIN_NEIGHBOURS,
+                       defaults.DENOISE_MAX_NEIGHBOURS))
+
+
+def denoise_points(
+    points: np.ndarray,
+    *,
+    k: int,
+    sigma: float,
+    move_sigmas: float = defaults.DENOISE_MOVE_SIGMAS,
+    residual_sigmas: float = defaults.DENOISE_RESIDUAL_SIGMAS,
+    chunk: int = defaults.REFINE_CHUNK,
+    workers: int = -1,
+) -> np.ndarray:
+    """Move each point onto the quadric fitted to its ``k`` nearest other points.
+
+    The moving-least-squares projection of `project_to_surface`, applied to the cloud
+    itself before the network sees it: with ``k`` well above the 10 of the refinement the
+    fits average the noise out. Each move is at most ``move_sigmas x sigma``, and a point
+    whose fit leaves a weighted RMS residual above ``residual_sigmas x sigma`` stays (its
+    neighbours are more than noise: a thin part, a crease). points: (N, 3) float64, N > k;
+    sigma: the noise's standard deviation in the points' units (`estimate_noise`).
+    Returns (N, 3) float64; the result does not depend on ``chunk`` or ``workers``.
+    """
+    points = check_points(points, dtype=np.float64, finite=True)
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 6 <= k < len(points):
+        raise ValueError(f"k must be an int in [6, {len(points) - 1}] (a quadric has 6 coefficients), got {k!r}")
+    if not sigma >= 0 or not move_sigmas >= 0 or not residual_sigmas >= 0:
+        raise ValueError(f"sigma, move_sigmas and residual_sigmas must be >= 0, got {sigma!r}, {move_sigmas!r}, {residual_sigmas!r}")
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    out = np.empty(points.shape, np.float64)
+
+    def denoise_chunk(lo: int) -> None:
+        q = points[lo : lo + chunk]
+        d, i = tree.query(q, k=int(k) + 1, workers=1)
+        out[lo : lo + chunk] = _quadric_projection(q, points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=move_sigmas * sigma,
+                                                   residual_limit=residual_sigmas * sigma)
+
+    _run_in_chunks(denoise_chunk, len(points), chunk, workers)
     return out

@@ -18,13 +18,13 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from puup.defaults import METADATA_FORMAT_VERSION
+from training.checkpoint import load_checkpoint
 from training.config import NetworkConfig
 from training.network import PUNet
 
 # Opset the graph is written in (TopK with `largest`, ReduceMax with axes input...).
 OPSET = 18
-# Metadata format version; must match puup.defaults.METADATA_FORMAT_VERSION.
-FORMAT_VERSION = 1
 # Largest |onnxruntime - torch| accepted on unit-sphere patches (float32 kernels differ
 # in summation order; measured ~1e-6 on trained and He-initialised nets).
 PARITY_TOLERANCE = 1e-4
@@ -43,7 +43,7 @@ class ParityReport(NamedTuple):
 def build_metadata(config: NetworkConfig, provenance: dict | None = None, metrics: dict | None = None) -> dict:
     """The metadata dict written into the model file (each value is JSON-encoded)."""
     return {
-        "puup_format_version": FORMAT_VERSION,
+        "puup_format_version": METADATA_FORMAT_VERSION,
         "architecture": "PU-Net (Yu et al., CVPR 2018)",
         "precision": "fp32",
         "rate": config.rate,
@@ -182,8 +182,12 @@ def publish_file(tmp: str | Path, path: str | Path) -> None:
 
 
 def load_checkpoint_model(checkpoint: str | Path) -> tuple[PUNet, dict]:
-    """Rebuild a PUNet from a training checkpoint; returns (model, checkpoint dict)."""
-    ckpt = torch.load(str(checkpoint), map_location="cpu", weights_only=False)
+    """Rebuild a PUNet from a training checkpoint; returns (model, checkpoint dict).
+
+    The file is read as tensors and plain values only (training.checkpoint), so a crafted
+    one cannot run code; raises InputError naming the file when it is not a checkpoint.
+    """
+    ckpt = load_checkpoint(checkpoint)
     config = NetworkConfig.from_dict(ckpt["config"]["network"])
     model = PUNet(config)
     model.load_state_dict(ckpt["model"])

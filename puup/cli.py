@@ -505,32 +505,75 @@ def reconstruct(
 
 
 # ------------------------------------------------------------------ train
+# The flags of `puup train` that override a setting of the recipe, by the setting's path in training.config.
+_TRAIN_OVERRIDES = {
+    "seed": "--seed",
+    "validation.val_every": "--val-every",
+    "validation.val_noise": "--val-noise",
+    "schedule.batch_size": "--batch-size",
+    "schedule.learning_rate": "--lr",
+    "loss.kind": "--loss",
+    "loss.repulsion_h": "--repulsion-h",
+    "sampler.jitter_sigma": "--jitter",
+    "sampler.noise_max": "--noise",
+    "sampler.noise_fraction": "--noise-fraction",
+    "sampler.nonuniform_fraction": "--nonuniform",
+    "sampler.fps_fraction": "--fps-inputs",
+    "patches.patches_per_mesh": "--patches-per-mesh",
+}
+# The argument or flag behind each parameter name training.config's errors use (TrainOptions fields, settings).
+_TRAIN_FLAGS = {
+    "data_dir": "DATA", "name": "--name", "recipe": "--config", "resume": "--resume", "device": "--device",
+    "val_dir": "--val", "init": "--init", "threads": "--threads", "steps": "--steps", "max_minutes": "--max-minutes",
+    **{path.rpartition(".")[2]: flag for path, flag in _TRAIN_OVERRIDES.items()},
+}
+
+
+def _recipe_default(path: str) -> str:
+    """Help text for a setting's default: its value in each recipe of training.config (no markup brackets)."""
+    from training.config import CONFIGS
+
+    def text(value) -> str:
+        return (", ".join(map(str, value)) or "none") if isinstance(value, tuple) else str(value)
+
+    shown = {name: text(cfg.get(path)) for name, cfg in CONFIGS.items()}
+    if len(set(shown.values())) == 1:
+        return f"Default: {next(iter(shown.values()))} (the recipe's)."
+    return "Default: the recipe's (" + ", ".join(f"{name} {v}" for name, v in shown.items()) + ")."
+
+
+def _train_error(exc: InputError) -> InputError:
+    """An error of training/ as `puup train` reports it: each parameter it names spelled as the flag that sets it
+    (parameters no flag sets keep their names)."""
+    return InputError(exc.render(lambda param: _TRAIN_FLAGS.get(param, param)))
+
+
 @app.command(no_args_is_help=True)
 def train(
     data: Path = typer.Argument(..., help="Folder of training meshes (.off .obj .ply .stl).", show_default=False),
     name: str = typer.Option("default", "--name", "-n", help="Run name: the run lives in RUNS/NAME.", rich_help_panel="Run"),
     runs: Path = typer.Option(Path("runs"), "--runs", help="Folder holding the runs.", rich_help_panel="Run"),
-    config: str = typer.Option("fast", "--config", "-c", help="Recipe: 'fast' (256 -> 1024, CPU) or 'paper' (1024 -> 4096).", rich_help_panel="Recipe"),
-    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop after this many minutes of this invocation.", rich_help_panel="Budget", show_default=False),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Stop at this total step count [default: the recipe's epochs].", rich_help_panel="Budget", show_default=False),
+    config: str = typer.Option("fast", "--config", "-c", help="Recipe of training/config.py: 'fast' (256 -> 1024, CPU) or 'paper' (1024 -> 4096); the options below override its settings.", rich_help_panel="Recipe"),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop after this many minutes of this invocation. Default: no time limit.", rich_help_panel="Budget", show_default=False),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Stop at this total step count. Default: the recipe's epochs over the patch set.", rich_help_panel="Budget", show_default=False),
     resume: bool = typer.Option(False, "--resume", help="Continue RUNS/NAME from its last checkpoint.", rich_help_panel="Run"),
-    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, batches and augmentation.", rich_help_panel="Run"),
+    seed: Optional[int] = typer.Option(None, "--seed", help=f"Seed of initialisation, batches and augmentation. {_recipe_default('seed')}", rich_help_panel="Run", show_default=False),
     device: str = typer.Option("cpu", "--device", help="torch device: cpu or cuda.", rich_help_panel="Run"),
-    val: Optional[Path] = typer.Option(None, "--val", help="Folder of validation meshes [default: a 'val' folder beside DATA, if any].", rich_help_panel="Run", show_default=False),
-    val_every: int = typer.Option(200, "--val-every", help="Validate (and checkpoint) every this many steps; 0 = only at the end.", rich_help_panel="Run"),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Patches per step [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate [default: the recipe's 1e-3].", rich_help_panel="Recipe", show_default=False),
-    loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
-    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units [default: the paper's 0.03].", rich_help_panel="Recipe", show_default=False),
-    jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
-    noise: float = typer.Option(0.0, "--noise", help="Noise augmentation: largest per-patch Gaussian sigma on inputs (patch radius 1); each noisy patch draws its sigma in [0, NOISE].", rich_help_panel="Recipe"),
-    noise_fraction: float = typer.Option(0.5, "--noise-fraction", help="Fraction of patches that get the noise augmentation.", rich_help_panel="Recipe"),
-    val_noise: str = typer.Option("", "--val-noise", help="Also validate on inputs with these noise levels (comma-separated, x bounding-box diagonal), e.g. 0.01.", rich_help_panel="Run"),
-    nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
-    fps_inputs: float = typer.Option(defaults.TRAIN_FPS_INPUTS, "--fps-inputs", help="Fraction of patches whose input is an evenly spaced (farthest-point) subset.", rich_help_panel="Recipe"),
-    init: Optional[Path] = typer.Option(None, "--init", help="Start from the weights of this checkpoint (.pt of the same recipe), e.g. to fine-tune.", rich_help_panel="Run", show_default=False),
-    patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help="Patches cut from each mesh [default: 100].", rich_help_panel="Recipe", show_default=False),
-    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads.", rich_help_panel="Run", show_default=False),
+    val: Optional[Path] = typer.Option(None, "--val", help="Folder of validation meshes. Default: a 'val' folder beside DATA, if any.", rich_help_panel="Run", show_default=False),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help=f"Validate (and checkpoint) every this many steps; 0 = only at the end. {_recipe_default('validation.val_every')}", rich_help_panel="Run", show_default=False),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help=f"Patches per step. {_recipe_default('schedule.batch_size')}", rich_help_panel="Recipe", show_default=False),
+    lr: Optional[float] = typer.Option(None, "--lr", help=f"Initial learning rate. {_recipe_default('schedule.learning_rate')}", rich_help_panel="Recipe", show_default=False),
+    loss: Optional[str] = typer.Option(None, "--loss", help=f"Reconstruction loss: emd or chamfer. {_recipe_default('loss.kind')}", rich_help_panel="Recipe", show_default=False),
+    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help=f"Repulsion kernel width h in patch units. {_recipe_default('loss.repulsion_h')}", rich_help_panel="Recipe", show_default=False),
+    jitter: Optional[float] = typer.Option(None, "--jitter", help=f"Gaussian noise sigma on inputs (patch radius 1), for noise robustness. {_recipe_default('sampler.jitter_sigma')}", rich_help_panel="Recipe", show_default=False),
+    noise: Optional[float] = typer.Option(None, "--noise", help=f"Noise augmentation: largest per-patch Gaussian sigma on inputs (patch radius 1); each noisy patch draws its sigma in [0, NOISE]. {_recipe_default('sampler.noise_max')}", rich_help_panel="Recipe", show_default=False),
+    noise_fraction: Optional[float] = typer.Option(None, "--noise-fraction", help=f"Fraction of patches that get the noise augmentation. {_recipe_default('sampler.noise_fraction')}", rich_help_panel="Recipe", show_default=False),
+    val_noise: Optional[str] = typer.Option(None, "--val-noise", help=f"Also validate on inputs with these noise levels (comma-separated, x bounding-box diagonal), e.g. 0.01. {_recipe_default('validation.val_noise')}", rich_help_panel="Run", show_default=False),
+    nonuniform: Optional[float] = typer.Option(None, "--nonuniform", help=f"Fraction of patches with non-uniform input subsets. {_recipe_default('sampler.nonuniform_fraction')}", rich_help_panel="Recipe", show_default=False),
+    fps_inputs: Optional[float] = typer.Option(None, "--fps-inputs", help=f"Fraction of patches whose input is an evenly spaced (farthest-point) subset. {_recipe_default('sampler.fps_fraction')}", rich_help_panel="Recipe", show_default=False),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from the weights of this checkpoint (.pt of the same recipe) or model (.onnx), e.g. to fine-tune. Default: random weights.", rich_help_panel="Run", show_default=False),
+    patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help=f"Patches cut from each mesh. {_recipe_default('patches.patches_per_mesh')}", rich_help_panel="Recipe", show_default=False),
+    threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads. Default: torch's.", rich_help_panel="Run", show_default=False),
     export: bool = typer.Option(True, "--export/--no-export", help="Export best.pt to RUNS/NAME/model.onnx at the end.", rich_help_panel="Run"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.", rich_help_panel="Run"),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel="Run"),
@@ -541,47 +584,39 @@ def train(
              puup upsample scan.ply --model runs/mine/model.onnx
     """
     with handle_errors(verbose):
-        if not data.is_dir():
-            raise InputError(f"DATA {data} is not a folder; give a folder of meshes")
-        try:
-            from training.loop import TrainOptions, train as run_training
-        except ImportError as exc:
-            raise InputError(f"puup train needs torch ({exc}); install with: pip install torch==2.13.0 'puup[train]'") from None
+        from training.config import TrainOptions
+
         if val is None and (data.parent / "val").is_dir() and data.resolve() != (data.parent / "val").resolve():
             val = data.parent / "val"
-        if val is not None and not val.is_dir():
-            raise InputError(f"--val {val} is not a folder")
-        if not (0 <= nonuniform <= 1 and 0 <= fps_inputs <= 1 and nonuniform + fps_inputs <= 1):
-            raise InputError(f"--nonuniform ({nonuniform}) and --fps-inputs ({fps_inputs}) must be in [0, 1] and sum to at most 1")
-        if init is not None and not init.is_file():
-            raise InputError(f"--init {init} is not a file; give a checkpoint such as runs/NAME/best.pt or a model .onnx")
-        if repulsion_h is not None and not repulsion_h > 0:
-            raise InputError(f"--repulsion-h must be > 0, got {repulsion_h}")
-        if loss is not None and loss not in ("emd", "chamfer"):
-            raise InputError(f"--loss must be emd or chamfer, got {loss!r}")
+        levels = None
+        if val_noise is not None:
+            try:
+                levels = tuple(float(v) for v in val_noise.split(",") if v.strip())
+            except ValueError:
+                raise InputError(f"--val-noise must be comma-separated numbers, e.g. 0.005,0.01, got {val_noise!r}") from None
+        given = {"--seed": seed, "--val-every": val_every, "--val-noise": levels, "--batch-size": batch_size, "--lr": lr,
+                 "--loss": loss, "--repulsion-h": repulsion_h, "--jitter": jitter, "--noise": noise,
+                 "--noise-fraction": noise_fraction, "--nonuniform": nonuniform, "--fps-inputs": fps_inputs,
+                 "--patches-per-mesh": patches_per_mesh}
         opts = TrainOptions(
-            data_dir=data, name=name, runs_dir=runs, config=config, max_minutes=max_minutes, steps=steps, resume=resume,
-            seed=seed, device=device, val_dir=val, val_every=val_every, batch_size=batch_size, learning_rate=lr, loss=loss,
-            repulsion_h=repulsion_h, jitter=jitter, noise_max=noise, noise_fraction=noise_fraction,
-            val_noise=tuple(float(v) for v in val_noise.split(",") if v.strip()), nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
-            export=export,
+            data_dir=data, name=name, runs_dir=runs, recipe=config, max_minutes=max_minutes, steps=steps, resume=resume,
+            device=device, val_dir=val, init=init, threads=threads, export=export,
+            overrides={path: given[flag] for path, flag in _TRAIN_OVERRIDES.items() if given[flag] is not None},
         )
         try:
-            opts.resolved()
-        except ValueError as exc:
-            raise InputError(f"--config: {exc}") from None
-        if init is not None and not resume:
-            from training.loop import load_init_checkpoint
-
+            cfg = opts.resolved()
             try:
-                load_init_checkpoint(init, opts.resolved())
-            except ValueError as exc:
-                raise InputError(str(exc)) from None
-        run_dir = runs / name
-        if run_dir.exists() and any(run_dir.iterdir()) and not resume:
-            raise InputError(f"run folder {run_dir} exists; pass --resume to continue it or choose another --name")
-        if resume and not (run_dir / "last.pt").exists():
-            raise InputError(f"nothing to resume in {run_dir}; drop --resume to start a new run")
+                from training.checkpoint import load_checkpoint
+                from training.loop import load_init_checkpoint, train as run_training
+            except ImportError as exc:
+                raise InputError(f"puup train needs torch ({exc}); install with: pip install torch==2.13.0 'puup[train]'") from None
+            # Read the checkpoint a run starts from now, so a bad file fails before the patches are built.
+            if init is not None and not resume:
+                load_init_checkpoint(init, cfg)
+            if resume:
+                load_checkpoint(opts.run_dir / "last.pt")
+        except InputError as exc:
+            raise _train_error(exc) from None
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         progress = Progress(

@@ -148,7 +148,3 @@ FSCORE_THRESHOLD = 0.01
 # order, so only 1 thread gives the same mesh bit for bit on every run (~1.3x slower).
 POISSON_THREADS = 1
 
-# --- puup train (its torch side lives in training/; these are shared with the CLI) -----
-# Fraction of training inputs that are farthest-point subsets of the gt (the rest uniform random ones): evenly
-# spaced inputs (Poisson-disk tests, resampled scans) and random ones (raw scans) both occur, so both are trained.
-TRAIN_FPS_INPUTS = 0.5

@@ -125,9 +125,9 @@ def test_repulsion_width_follows_the_recipe_and_the_option(trained_run, mesh_fol
     import training.losses as losses
     from training.config import CONFIGS
 
-    assert CONFIGS["paper"].repulsion_h == 0.03 and CONFIGS["fast"].repulsion_h == 0.03
+    assert CONFIGS["paper"].loss.repulsion_h == 0.03 and CONFIGS["fast"].loss.repulsion_h == 0.03
     run, _, _ = trained_run
-    assert json.loads((run / "config.json").read_text())["config"]["repulsion_h"] == 0.03
+    assert json.loads((run / "config.json").read_text())["config"]["loss"]["repulsion_h"] == 0.03
     seen = []
     real = losses.total_loss
     monkeypatch.setattr(losses, "total_loss", lambda *a, **kw: seen.append(kw["h"]) or real(*a, **kw))
@@ -166,3 +166,76 @@ def test_init_from_a_model_of_another_recipe_is_refused():
 
     with pytest.raises(ValueError, match="different network than this recipe"):
         load_init_checkpoint(default_model_path(), PAPER)
+
+
+def test_config_json_holds_the_full_resolved_config(trained_run):
+    from test_config import dict_paths, leaf_paths
+
+    from training.config import CONFIGS, TrainConfig
+
+    run, _, _ = trained_run
+    saved = json.loads((run / "config.json").read_text())
+    cfg = TrainConfig.from_dict(saved["config"])
+    assert dict_paths(saved["config"]) == leaf_paths(cfg)  # every field, none left to a default elsewhere
+    # the recipe with the command line's overrides (the resume test may have rerun it with other values)
+    assert saved["options"]["recipe"] == "fast"
+    assert set(saved["options"]["overrides"]) == {"seed", "schedule.batch_size", "patches.patches_per_mesh"}
+    assert cfg == CONFIGS["fast"].with_overrides(saved["options"]["overrides"]) and cfg.patches.patches_per_mesh == 3
+    from puup.model import Model
+
+    recorded = TrainConfig.from_dict(Model(run / "model.onnx").info.metadata["training"]["config"])
+    assert (recorded.network, recorded.patches, recorded.seed) == (cfg.network, cfg.patches, 1)
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--repulsion-h", "-1"], "--repulsion-h must be > 0, got -1.0"),
+        (["--loss", "l2"], "--loss must be one of emd, chamfer, got 'l2'"),
+        (["--batch-size", "0"], "--batch-size must be an integer >= 1, got 0"),
+        (["--lr", "0"], "--lr must be a finite number > 0, got 0.0"),
+        (["--jitter", "-0.1"], "shift_max and --jitter must be >= 0"),
+        (["--noise", "-0.1"], "--noise must be >= 0 and --noise-fraction in [0, 1], got -0.1, 0.5"),
+        (["--noise-fraction", "1.5"], "--noise must be >= 0 and --noise-fraction in [0, 1], got 0.0, 1.5"),
+        (["--nonuniform", "1.5"], "--nonuniform must be in [0, 1], got 1.5"),
+        (["--fps-inputs", "-0.5"], "--fps-inputs must be in [0, 1 - --nonuniform], got -0.5 with --nonuniform 0.0"),
+        (["--val-every", "-1"], "--val-every must be an integer >= 0, got -1"),
+        (["--val-noise", "-0.01"], "--val-noise must hold finite levels >= 0, got (-0.01,)"),
+        (["--val-noise", "abc"], "--val-noise must be comma-separated numbers"),
+        (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
+        (["--patches-per-mesh", "0"], "--patches-per-mesh must be an integer >= 1, got 0"),
+        (["--config", "fsat"], "--config must be one of paper, fast: unknown config 'fsat'; did you mean 'fast'?"),
+        (["--steps", "-1"], "--steps must be an integer >= 0, got -1"),
+        (["--max-minutes", "0"], "--max-minutes must be a finite number > 0, got 0.0"),
+        (["--threads", "0"], "--threads must be an integer >= 1, got 0"),
+        (["--device", "gpu"], "--device must be cpu, cuda, cuda:N or mps, got 'gpu'"),
+        (["--name", "a/b"], "--name must be a folder name"),
+        (["--val", "/nonexistent/val"], "--val /nonexistent/val is not a folder"),
+        (["--resume"], "--resume needs "),
+    ],
+)
+def test_bad_options_are_one_error_line_naming_the_flag(mesh_folders, tmp_path, flags, message):
+    res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--runs", str(tmp_path / "runs"), "--quiet", *flags])
+    lines = res.stderr.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("Error: "), res.stderr
+    assert message in lines[0]
+    assert not (tmp_path / "runs").exists()  # refused before any work
+
+
+def test_crafted_checkpoints_are_refused_by_init_and_resume_without_running_code(mesh_folders, tmp_path):
+    from test_checkpoint import write_hostile_checkpoint
+
+    marker = tmp_path / "marker"
+    hostile = tmp_path / "hostile.pt"
+    write_hostile_checkpoint(hostile, marker)
+    run = tmp_path / "runs" / "r"
+    run.mkdir(parents=True)
+    write_hostile_checkpoint(run / "last.pt", marker)
+    base = ["train", str(mesh_folders / "train"), "--runs", str(tmp_path / "runs"), "--steps", "1", "--quiet"]
+    for flags, name in (["--name", "new", "--init", str(hostile)], hostile), (["--name", "r", "--resume"], run / "last.pt"):
+        res = runner.invoke(app, [*base, *flags])
+        lines = res.stderr.strip().splitlines()
+        assert res.exit_code == 2 and len(lines) == 1, res.stderr
+        assert f"{name} is not a puup training checkpoint" in lines[0] and "refused without running it" in lines[0]
+        assert not marker.exists()
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["r"]

@@ -11,10 +11,9 @@ from scipy.spatial import cKDTree
 
 from puup.errors import InputError
 from training import data
+from training.config import PatchConfig, SamplerConfig
 from training.data import (
     PatchSampler,
-    PatchSettings,
-    SamplerSettings,
     build_mesh_patches,
     build_patches,
     find_geodesic_ball,
@@ -31,7 +30,7 @@ from training.data import (
 
 # Small patches keep every test here quick; the algorithm does not depend on the size.
 # Radii fixed here (not the defaults), so the strip below stays narrower than every patch.
-SMALL = PatchSettings(gt_points=128, patches_per_mesh=4, radii=(0.15, 0.2, 0.25, 0.3))
+SMALL = PatchConfig(gt_points=128, patches_per_mesh=4, radii=(0.15, 0.2, 0.25, 0.3))
 
 
 def assert_close(actual, expected, *, atol=1e-6, rtol=1e-6):
@@ -227,7 +226,7 @@ def test_sample_farthest_points_order_and_rejects():
 
 def test_build_mesh_patches_on_a_plane():
     vertices, faces = grid_mesh(4, 4, 2.0, 2.0)
-    settings = PatchSettings(gt_points=256, patches_per_mesh=6)
+    settings = PatchConfig(gt_points=256, patches_per_mesh=6)
     patches, radius = build_mesh_patches(vertices, faces, settings, rng=np.random.default_rng(0))
     assert patches.shape == (6, 256, 3) and patches.dtype == np.float32
     assert radius.shape == (6,) and np.isin(radius, np.float32(settings.radii)).all()
@@ -247,18 +246,18 @@ def test_build_mesh_patches_is_geodesic_on_a_thin_slab():
     # (z constant); without the normal test the kNN graph would pull in the opposite face every time.
     vertices, faces = box_mesh(1.0, 1.0, 0.004)
     single_face = {}
-    for turn in (data.MAX_NORMAL_TURN_DEG, 180.0):
-        settings = PatchSettings(gt_points=128, patches_per_mesh=12, radii=(0.15,), max_normal_turn_deg=turn)
+    for turn in (PatchConfig.max_normal_turn_deg, 180.0):
+        settings = PatchConfig(gt_points=128, patches_per_mesh=12, radii=(0.15,), max_normal_turn_deg=turn)
         patches, _ = build_mesh_patches(vertices, faces, settings, rng=np.random.default_rng(4))
         assert len(patches) == 12
         single_face[turn] = sum(np.ptp(p[:, 2]) < 1e-6 for p in patches)
-    assert single_face[data.MAX_NORMAL_TURN_DEG] >= 4  # about 60% of seeds are >= 0.15 from the rim
+    assert single_face[PatchConfig.max_normal_turn_deg] >= 4  # about 60% of seeds are >= 0.15 from the rim
     assert single_face[180.0] == 0
 
 
 def test_build_mesh_patches_per_area_and_drops_small_parts():
     vertices, faces = grid_mesh(4, 4, 2.0, 2.0)  # area 2 after normalisation (side sqrt 2)
-    settings = PatchSettings(gt_points=64, patches_per_mesh=1, patches_per_area=2.0)
+    settings = PatchConfig(gt_points=64, patches_per_mesh=1, patches_per_area=2.0)
     patches, _ = build_mesh_patches(vertices, faces, settings, rng=np.random.default_rng(0))
     assert len(patches) == 4
     strip, strip_faces = grid_mesh(8, 1, 2.0, 0.01)
@@ -289,7 +288,7 @@ def test_build_patches_skips_caches_and_reloads(mesh_dir: Path, tmp_path: Path, 
     assert second.mesh_names == first.mesh_names and second.skipped == first.skipped
     monkeypatch.undo()
 
-    changed = build_patches(mesh_dir, PatchSettings(gt_points=128, patches_per_mesh=3), cache_dir=cache)
+    changed = build_patches(mesh_dir, PatchConfig(gt_points=128, patches_per_mesh=3), cache_dir=cache)
     assert not changed.from_cache and changed.cache_path != first.cache_path
     write_off(mesh_dir / "plane.off", *grid_mesh(5, 5, 2.0, 2.0))
     assert data.patch_cache_key(data._list_mesh_files(mesh_dir), SMALL)[:20] not in first.cache_path.name
@@ -355,12 +354,12 @@ def test_build_patches_rejects_folders(tmp_path: Path):
 )
 def test_patch_settings_rejects(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        PatchSettings(**kwargs)
+        PatchConfig(**kwargs)
 
 
 def test_patch_settings_json_is_canonical():
-    assert PatchSettings(radii=[0.2, 0.3]).to_json() == PatchSettings(radii=(0.2, 0.3)).to_json()
-    assert PatchSettings().to_json() != PatchSettings(seed=1).to_json()
+    assert PatchConfig(radii=[0.2, 0.3]).to_json() == PatchConfig(radii=(0.2, 0.3)).to_json()
+    assert PatchConfig().to_json() != PatchConfig(seed=1).to_json()
 
 
 # --- batches ---------------------------------------------------------------------------------------
@@ -397,7 +396,7 @@ def test_random_rotations_are_proper_and_spread():
 
 
 @pytest.mark.parametrize(
-    ("sigma_range", "floor", "ratio"), [(data.BUMP_SIGMA_RANGE, data.BUMP_FLOOR, 0.9), ((0.5, 0.5), 1e-6, 0.7)]
+    ("sigma_range", "floor", "ratio"), [(SamplerConfig.bump_sigma_range, SamplerConfig.bump_floor, 0.9), ((0.5, 0.5), 1e-6, 0.7)]
 )
 def test_input_subset_keys_bump_concentrates_the_subset(sigma_range, floor, ratio):
     points = np.random.default_rng(0).uniform(-1, 1, (1024, 3))
@@ -445,7 +444,7 @@ def test_sample_batch_contract(patches):
 
 
 def test_sample_batch_is_reproducible(patches):
-    sampler = PatchSampler(patches, SamplerSettings(nonuniform_fraction=0.5, jitter_sigma=0.01))
+    sampler = PatchSampler(patches, SamplerConfig(nonuniform_fraction=0.5, jitter_sigma=0.01))
     a = sampler.sample_batch(np.random.default_rng(7), 5)
     b = sampler.sample_batch(np.random.default_rng(7), 5)
     c = sampler.sample_batch(np.random.default_rng(8), 5)
@@ -470,9 +469,9 @@ def test_fps_inputs_are_evenly_spaced(patches):
         batch = PatchSampler(patches, settings).sample_batch(np.random.default_rng(0), 8)
         return np.array([cKDTree(x).query(x, k=2)[0][:, 1].min() for x in batch.inputs])
 
-    even, random = min_spacing(SamplerSettings(fps_fraction=1.0)), min_spacing(SamplerSettings())
+    even, random = min_spacing(SamplerConfig(fps_fraction=1.0)), min_spacing(SamplerConfig())
     assert even.min() > 2 * random.max()
-    batch = PatchSampler(patches, SamplerSettings(fps_fraction=1.0)).sample_batch(np.random.default_rng(0), 4)
+    batch = PatchSampler(patches, SamplerConfig(fps_fraction=1.0)).sample_batch(np.random.default_rng(0), 4)
     for inputs, gts in zip(batch.inputs, batch.gts):
         assert nearest_distance(inputs, gts).max() < 1e-5 and fps_violation(inputs) < 1e-5
 
@@ -489,7 +488,7 @@ def test_sample_batch_augments_by_a_similarity(patches):
 
 def test_sample_batch_jitter_moves_inputs_only(patches):
     sigma = 0.01
-    sampler = PatchSampler(patches, SamplerSettings(jitter_sigma=sigma))
+    sampler = PatchSampler(patches, SamplerConfig(jitter_sigma=sigma))
     batch = sampler.sample_batch(np.random.default_rng(0), 4)
     for inputs, gts in zip(batch.inputs, batch.gts):
         off = nearest_distance(inputs, gts)
@@ -533,9 +532,9 @@ def test_validation_batches_are_deterministic_and_unaugmented(patches):
 @pytest.mark.parametrize(
     ("shape", "settings", "match"),
     [
-        ((0, 256, 3), SamplerSettings(), "patches is empty"),
-        ((4, 256), SamplerSettings(), r"patches must have shape \(P, N, 3\), got \(4, 256\)"),
-        ((4, 250, 3), SamplerSettings(), "gt points per patch .250. must be divisible by rate 4"),
+        ((0, 256, 3), SamplerConfig(), "patches is empty"),
+        ((4, 256), SamplerConfig(), r"patches must have shape \(P, N, 3\), got \(4, 256\)"),
+        ((4, 250, 3), SamplerConfig(), "gt points per patch .250. must be divisible by rate 4"),
     ],
 )
 def test_patch_sampler_rejects(shape, settings, match):
@@ -566,15 +565,15 @@ def test_patch_sampler_rejects_batch_size(patches):
 )
 def test_sampler_settings_rejects(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        SamplerSettings(**kwargs)
+        SamplerConfig(**kwargs)
 
 
 def test_noise_augmentation_moves_a_fraction_of_inputs_by_a_bounded_sigma(patches):
     clean = PatchSampler(patches).sample_batch(np.random.default_rng(0), 8)
     # noise_fraction 0: the extra draws come last, so subsets and poses are those of the clean batch
-    none = PatchSampler(patches, SamplerSettings(noise_max=0.05, noise_fraction=0.0)).sample_batch(np.random.default_rng(0), 8)
+    none = PatchSampler(patches, SamplerConfig(noise_max=0.05, noise_fraction=0.0)).sample_batch(np.random.default_rng(0), 8)
     assert np.array_equal(none.inputs, clean.inputs) and np.array_equal(none.gts, clean.gts)
-    noisy = PatchSampler(patches, SamplerSettings(noise_max=0.05, noise_fraction=1.0)).sample_batch(np.random.default_rng(0), 8)
+    noisy = PatchSampler(patches, SamplerConfig(noise_max=0.05, noise_fraction=1.0)).sample_batch(np.random.default_rng(0), 8)
     offsets = [nearest_distance(i, g).mean() for i, g in zip(noisy.inputs, noisy.gts)]
     assert max(offsets) > 0.01  # sigma drawn in [0, 0.05]: most patches move visibly
     assert max(offsets) < 0.05 * math.sqrt(3) * 1.5  # and none by more than the largest sigma allows
@@ -582,6 +581,6 @@ def test_noise_augmentation_moves_a_fraction_of_inputs_by_a_bounded_sigma(patche
 
 def test_noise_settings_are_checked():
     with pytest.raises(ValueError, match="noise_max must be >= 0 and noise_fraction in"):
-        SamplerSettings(noise_max=-0.1)
+        SamplerConfig(noise_max=-0.1)
     with pytest.raises(ValueError, match="noise_fraction in \\[0, 1\\], got 0.0, 1.5"):
-        SamplerSettings(noise_fraction=1.5)
+        SamplerConfig(noise_fraction=1.5)

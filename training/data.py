@@ -6,7 +6,7 @@ The pipeline follows PU-Net (Yu et al., CVPR 2018, section 4.1):
    vertex lies at distance 1 (it then fits the unit sphere about that centre; this is not
    the minimal enclosing sphere). Patch radii below are in these units.
 2. Seeds are drawn uniformly by area on the surface. Around each seed a patch of geodesic
-   radius ``d`` (drawn per patch from ``PatchSettings.radii``) is grown.
+   radius ``d`` (drawn per patch from ``PatchConfig.radii``) is grown.
 3. Geodesic distance is measured on a k-nearest-neighbour graph of a dense, uniform
    surface sample (edge weight = Euclidean length), by Dijkstra from the seed, restricted
    to the Euclidean ball of radius ``d`` (a path of length <= d never leaves that ball, so
@@ -29,140 +29,36 @@ as input, orders it by farthest point sampling (the model contract: the first ``
 input points are an FPS set of size ``k``), augments input and gt identically and
 re-normalises both by the input's centroid and farthest-point radius — the same
 normalisation ``puup`` applies to input patches at inference time.
+
+Every setting named here is a field of :class:`training.config.PatchConfig` (patch
+building) or :class:`training.config.SamplerConfig` (batches), with its reason.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
 import math
 import os
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from puup.defaults import MIN_PATCH_RADIUS
 from puup.errors import InputError
 from puup.sampling import SurfaceSample, sample_surface_points  # noqa: F401 - part of this module's API
 from puup.sampling import check_mesh_arrays as _check_mesh
 from puup.sampling import corner_areas as _triangle_areas
 from puup.sampling import sample_in_triangles as _sample_in_triangles
+from training.config import PATCH_FPS_BUCKET_HEIGHT, PatchConfig, SamplerConfig
 
 logger = logging.getLogger(__name__)
 
-# --- patch building (every value here is part of the cache key via PatchSettings) ------
-# Ground-truth points per patch: 1024 for our fast recipe; the paper uses 4096.
-GT_POINTS = 1024
-# Patches per mesh when not scaled by area: PU-Net cuts 100 patches from each of its 40 meshes.
-PATCHES_PER_MESH = 100
-# Geodesic patch radii in normalised-mesh units (mesh in the unit sphere); one drawn per patch, so scales vary.
-# They span the patches puup upsample cuts: a 256-point patch of a 2048-point shape covers 1/8 of its area,
-# a flat-disk radius of 0.30-0.59 (10th-90th percentile) on the train meshes, and of a 5000-point one 0.19-0.37.
-# (Version 1 used 0.15-0.3; the model then met more curvature per patch at inference than in training.)
-PATCH_RADII = (0.2, 0.3, 0.4, 0.5, 0.6)
-# Dense candidates per kept gt point for a flat disk of the patch radius: 4 leaves FPS room to space points evenly.
-CANDIDATE_FACTOR = 4.0
-# Neighbours per node of the geodesic graph: 10 keeps the graph connected and the path overestimate at a few percent.
-GRAPH_NEIGHBOURS = 10
-# Largest turn (degrees) between face normals across a graph edge: 150 keeps sharp CAD edges, cuts thin-wall shortcuts.
-MAX_NORMAL_TURN_DEG = 150.0
-# Triangles are split until every edge is at most this fraction of the smallest radius: tight candidate regions.
-REFINE_EDGE_FRACTION = 0.25
-# When a ball holds fewer than gt_points candidates its radius is multiplied by this factor and the patch retried.
-RADIUS_GROWTH = 1.25
-# How many times a patch radius may grow before the patch is dropped.
-MAX_RADIUS_GROWTHS = 2
-# Seed of every random choice in patch building.
-PATCH_SEED = 0
-# fpsample bucket-FPS tree height for a few thousand to some 10^4 candidates (measured fastest here).
-PATCH_FPS_BUCKET_HEIGHT = 5
-
-# --- batch sampling ---------------------------------------------------------------------
-# Upsampling rate: an input patch has gt_points / RATE points.
-RATE = 4
-# Range of the random isotropic scale (a no-op after joint normalisation, kept for unnormalised use).
-SCALE_RANGE = (0.8, 1.2)
-# Largest random shift per axis, in gt-patch units (a no-op after joint normalisation, like the scale).
-SHIFT_MAX = 0.1
-# Gaussian jitter sigma on input points only, in gt-patch units (patch radius 1); 0 = none, as in the paper.
-JITTER_SIGMA = 0.0
-# Jitter is clipped at this many sigmas so no input point flies off the surface.
-JITTER_CLIP_SIGMAS = 3.0
-# Largest per-patch noise sigma (gt-patch units) of the noise augmentation; 0 = off. Each noisy patch draws its
-# sigma uniformly in [0, NOISE_MAX], so one model sees clean and noisy inputs at every level in between.
-NOISE_MAX = 0.0
-# Fraction of patches per batch that get the noise augmentation (the others stay clean).
-NOISE_FRACTION = 0.5
-# Fraction of patches per batch whose input subset is drawn non-uniformly (0 = the paper's uniform subsets).
-NONUNIFORM_FRACTION = 0.0
-# Fraction of patches per batch whose input is a farthest-point (Poisson-disk-like) subset of the gt from a random
-# start instead of a uniform random one: evenly spaced scans and the 2048 Poisson-disk test inputs look like these.
-FPS_INPUT_FRACTION = 0.0
-# Range of the Gaussian density bump's sigma for non-uniform subsets, in gt-patch units.
-BUMP_SIGMA_RANGE = (0.3, 0.8)
-# Relative density floor of a non-uniform subset, so no part of the patch is left empty.
-BUMP_FLOOR = 0.05
-# Seed of the deterministic validation inputs.
-VALIDATION_SEED = 0
-# Smallest patch radius treated as non-degenerate when normalising.
-MIN_RADIUS = 1e-12
-
 # Bump when the cache layout or the patch algorithm changes, so old caches are not reused.
 PATCH_CACHE_VERSION = 1
-MESH_SUFFIXES = (".off", ".obj", ".ply", ".stl")
-
-
-@dataclass(frozen=True)
-class PatchSettings:
-    """Everything that decides which patches a mesh folder yields (all of it is hashed into the cache key).
-
-    ``patches_per_area``: when set, a mesh yields ``max(1, round(patches_per_area * area))``
-    patches, area measured after normalisation to the unit sphere; otherwise
-    ``patches_per_mesh`` each.
-    """
-
-    gt_points: int = GT_POINTS
-    patches_per_mesh: int = PATCHES_PER_MESH
-    patches_per_area: float | None = None
-    radii: tuple[float, ...] = PATCH_RADII
-    candidate_factor: float = CANDIDATE_FACTOR
-    graph_neighbours: int = GRAPH_NEIGHBOURS
-    max_normal_turn_deg: float = MAX_NORMAL_TURN_DEG
-    refine_edge_fraction: float = REFINE_EDGE_FRACTION
-    radius_growth: float = RADIUS_GROWTH
-    max_radius_growths: int = MAX_RADIUS_GROWTHS
-    seed: int = PATCH_SEED
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radii", tuple(float(r) for r in self.radii))
-        if not isinstance(self.gt_points, int) or self.gt_points < 2:
-            raise ValueError(f"gt_points must be an integer >= 2, got {self.gt_points!r}")
-        if not isinstance(self.patches_per_mesh, int) or self.patches_per_mesh < 1:
-            raise ValueError(f"patches_per_mesh must be an integer >= 1, got {self.patches_per_mesh!r}")
-        if self.patches_per_area is not None and not self.patches_per_area > 0:
-            raise ValueError(f"patches_per_area must be > 0 or None, got {self.patches_per_area!r}")
-        if not self.radii or not all(0 < r <= 2 for r in self.radii):
-            raise ValueError(f"radii must be a non-empty tuple of values in (0, 2], got {self.radii!r}")
-        if not self.candidate_factor >= 1:
-            raise ValueError(f"candidate_factor must be >= 1, got {self.candidate_factor!r}")
-        if not isinstance(self.graph_neighbours, int) or self.graph_neighbours < 2:
-            raise ValueError(f"graph_neighbours must be an integer >= 2, got {self.graph_neighbours!r}")
-        if not 0 < self.max_normal_turn_deg <= 180:
-            raise ValueError(f"max_normal_turn_deg must be in (0, 180], got {self.max_normal_turn_deg!r}")
-        if not 0 < self.refine_edge_fraction <= 1:
-            raise ValueError(f"refine_edge_fraction must be in (0, 1], got {self.refine_edge_fraction!r}")
-        if not self.radius_growth > 1:
-            raise ValueError(f"radius_growth must be > 1, got {self.radius_growth!r}")
-        if not isinstance(self.max_radius_growths, int) or self.max_radius_growths < 0:
-            raise ValueError(f"max_radius_growths must be an integer >= 0, got {self.max_radius_growths!r}")
-
-    def to_json(self) -> str:
-        """The settings as canonical JSON (sorted keys), as hashed into the cache key."""
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
 
 class SkippedFile(NamedTuple):
@@ -258,7 +154,7 @@ def normalize_mesh(vertices: np.ndarray) -> NormalizedMesh:
     vertices = np.asarray(vertices, dtype=np.float64)
     centre = (vertices.max(axis=0) + vertices.min(axis=0)) / 2
     scale = float(np.linalg.norm(vertices - centre, axis=1).max())
-    if not scale > MIN_RADIUS:
+    if not scale > MIN_PATCH_RADIUS:
         raise ValueError(f"mesh is degenerate: all {len(vertices)} vertices coincide")
     return NormalizedMesh((vertices - centre) / scale, centre, scale)
 
@@ -313,8 +209,8 @@ def find_geodesic_ball(
     radius: float,
     *,
     normals: np.ndarray | None = None,
-    neighbours: int = GRAPH_NEIGHBOURS,
-    max_normal_turn_deg: float = MAX_NORMAL_TURN_DEG,
+    neighbours: int = PatchConfig.graph_neighbours,
+    max_normal_turn_deg: float = PatchConfig.max_normal_turn_deg,
     source: int = 0,
 ) -> GeodesicBall:
     """Points within graph-geodesic ``radius`` of ``points[source]`` on a kNN graph.
@@ -379,7 +275,7 @@ def normalize_points(points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     centred = points - points.mean(axis=0)
     radius = np.linalg.norm(centred, axis=1).max()
-    if not radius > MIN_RADIUS:
+    if not radius > MIN_PATCH_RADIUS:
         raise ValueError(f"points are degenerate: all {len(points)} coincide")
     return centred / radius
 
@@ -396,7 +292,7 @@ class _PreparedMesh(NamedTuple):
     area: float
 
 
-def _prepare_mesh(vertices: np.ndarray, faces: np.ndarray, settings: PatchSettings) -> _PreparedMesh:
+def _prepare_mesh(vertices: np.ndarray, faces: np.ndarray, settings: PatchConfig) -> _PreparedMesh:
     from scipy.spatial import cKDTree
 
     _check_mesh(vertices, faces)
@@ -450,7 +346,7 @@ def _extract_patch(mesh: _PreparedMesh, seed: np.ndarray, seed_tri: int, radius:
 def build_mesh_patches(
     vertices: np.ndarray,
     faces: np.ndarray,
-    settings: PatchSettings = PatchSettings(),
+    settings: PatchConfig = PatchConfig(),
     *,
     rng: np.random.Generator,
     name: str = "mesh",
@@ -487,6 +383,8 @@ def build_mesh_patches(
 
 
 def _list_mesh_files(mesh_dir: Path) -> list[Path]:
+    from puup.io import MESH_SUFFIXES
+
     if not mesh_dir.is_dir():
         raise InputError(f"mesh folder {mesh_dir} does not exist; give a folder of OFF/OBJ/PLY/STL meshes")
     files = sorted(p for p in mesh_dir.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
@@ -503,7 +401,7 @@ def _file_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
-def patch_cache_key(files: list[Path], settings: PatchSettings, *, digests: list[str] | None = None) -> str:
+def patch_cache_key(files: list[Path], settings: PatchConfig, *, digests: list[str] | None = None) -> str:
     """sha256 hex digest over the cache version, the settings and each file's name and content sha256.
 
     ``digests``: the files' content sha256 hex digests when already computed.
@@ -518,7 +416,7 @@ def patch_cache_key(files: list[Path], settings: PatchSettings, *, digests: list
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def _mesh_rng(settings: PatchSettings, digest: str) -> np.random.Generator:
+def _mesh_rng(settings: PatchConfig, digest: str) -> np.random.Generator:
     # Seeded by the mesh's own content, so its patches do not depend on the other files in the folder.
     return np.random.default_rng([settings.seed, int(digest[:16], 16)])
 
@@ -537,7 +435,7 @@ def _load_cache(path: Path) -> PatchSet:
         )
 
 
-def _save_cache(path: Path, result: PatchSet, settings: PatchSettings) -> None:
+def _save_cache(path: Path, result: PatchSet, settings: PatchConfig) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     # Written next to the target, then renamed, so a reader never sees half a file.
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
@@ -560,7 +458,7 @@ def _save_cache(path: Path, result: PatchSet, settings: PatchSettings) -> None:
 
 def build_patches(
     mesh_dir: str | Path,
-    settings: PatchSettings = PatchSettings(),
+    settings: PatchConfig = PatchConfig(),
     *,
     cache_dir: str | Path | None = None,
     progress: Callable[[int, int, str], None] | None = None,
@@ -645,7 +543,7 @@ def normalize_patch_pair(inputs: np.ndarray, gts: np.ndarray) -> NormalizedPair:
     gts = np.asarray(gts, dtype=np.float64)
     centroid = inputs.mean(axis=1, keepdims=True)
     radius = np.linalg.norm(inputs - centroid, axis=2).max(axis=1)[:, None, None]
-    if not np.all(radius > MIN_RADIUS):
+    if not np.all(radius > MIN_PATCH_RADIUS):
         raise ValueError("an input patch is degenerate: all its points coincide")
     return NormalizedPair((inputs - centroid) / radius, (gts - centroid) / radius, centroid, radius)
 
@@ -666,7 +564,7 @@ def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def input_subset_keys(
-    points: np.ndarray, rng: np.random.Generator, *, bump: bool = False, sigma_range=BUMP_SIGMA_RANGE, floor=BUMP_FLOOR
+    points: np.ndarray, rng: np.random.Generator, *, bump: bool = False, sigma_range=SamplerConfig.bump_sigma_range, floor=SamplerConfig.bump_floor
 ) -> np.ndarray:
     """Random keys whose descending order is a weighted draw without replacement of ``points (N, 3)``.
 
@@ -697,51 +595,6 @@ def fps_subset_keys(points: np.ndarray, n: int, rng: np.random.Generator) -> np.
     return keys
 
 
-@dataclass(frozen=True)
-class SamplerSettings:
-    """How :class:`PatchSampler` turns gt patches into (input, gt) pairs."""
-
-    rate: int = RATE
-    rotate: bool = True
-    scale_range: tuple[float, float] = SCALE_RANGE
-    shift_max: float = SHIFT_MAX
-    jitter_sigma: float = JITTER_SIGMA
-    jitter_clip_sigmas: float = JITTER_CLIP_SIGMAS
-    noise_max: float = NOISE_MAX
-    noise_fraction: float = NOISE_FRACTION
-    nonuniform_fraction: float = NONUNIFORM_FRACTION
-    fps_fraction: float = FPS_INPUT_FRACTION
-    bump_sigma_range: tuple[float, float] = BUMP_SIGMA_RANGE
-    bump_floor: float = BUMP_FLOOR
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.rate, int) or self.rate < 1:
-            raise ValueError(f"rate must be an integer >= 1, got {self.rate!r}")
-        lo, hi = self.scale_range
-        if not 0 < lo <= hi:
-            raise ValueError(f"scale_range must satisfy 0 < low <= high, got {self.scale_range!r}")
-        if self.shift_max < 0 or self.jitter_sigma < 0 or self.jitter_clip_sigmas <= 0:
-            raise ValueError(
-                "shift_max and jitter_sigma must be >= 0 and jitter_clip_sigmas > 0, got "
-                f"{self.shift_max!r}, {self.jitter_sigma!r}, {self.jitter_clip_sigmas!r}"
-            )
-        if self.noise_max < 0 or not 0 <= self.noise_fraction <= 1:
-            raise ValueError(
-                f"noise_max must be >= 0 and noise_fraction in [0, 1], got {self.noise_max!r}, {self.noise_fraction!r}"
-            )
-        if not 0 <= self.nonuniform_fraction <= 1:
-            raise ValueError(f"nonuniform_fraction must be in [0, 1], got {self.nonuniform_fraction!r}")
-        if not 0 <= self.fps_fraction <= 1 or self.nonuniform_fraction + self.fps_fraction > 1:
-            raise ValueError(
-                f"fps_fraction must be in [0, 1 - nonuniform_fraction], got {self.fps_fraction!r} "
-                f"with nonuniform_fraction {self.nonuniform_fraction!r}"
-            )
-        if not 0 < self.bump_sigma_range[0] <= self.bump_sigma_range[1]:
-            raise ValueError(f"bump_sigma_range must satisfy 0 < low <= high, got {self.bump_sigma_range!r}")
-        if not 0 < self.bump_floor <= 1:
-            raise ValueError(f"bump_floor must be in (0, 1], got {self.bump_floor!r}")
-
-
 class PatchSampler:
     """Draws training and validation batches from gt patches; numpy only, no torch.
 
@@ -750,7 +603,7 @@ class PatchSampler:
     ``n_in = gt_points // rate`` points.
     """
 
-    def __init__(self, patches: np.ndarray, settings: SamplerSettings = SamplerSettings()):
+    def __init__(self, patches: np.ndarray, settings: SamplerConfig = SamplerConfig()):
         if not isinstance(patches, np.ndarray) or patches.ndim != 3 or patches.shape[2] != 3:
             raise ValueError(f"patches must have shape (P, N, 3), got {getattr(patches, 'shape', type(patches))}")
         if len(patches) == 0:
@@ -817,14 +670,17 @@ class PatchSampler:
         pair = normalize_patch_pair(inputs, gts)
         return Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))
 
-    def validation_batches(self, batch_size: int, *, seed: int = VALIDATION_SEED) -> Iterator[Batch]:
+    def validation_batches(self, batch_size: int, *, seed: int | None = None) -> Iterator[Batch]:
         """Every patch once, in order, without augmentation: deterministic for a given ``seed``.
 
-        Patch i's input is the uniform subset drawn by ``default_rng([seed, i])``, so it
-        does not depend on ``batch_size``; the last batch may be smaller.
+        Patch i's input is the uniform subset drawn by ``default_rng([seed, i])`` (``seed``:
+        ``settings.validation_seed`` when None), so it does not depend on ``batch_size``;
+        the last batch may be smaller.
         """
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        if seed is None:
+            seed = self.settings.validation_seed
         for start in range(0, len(self.patches), batch_size):
             gts = self.patches[start : start + batch_size]
             keys = np.stack(

@@ -1,14 +1,15 @@
 """The training loop: Adam on fresh 1/r subsets, validation with puup's own pipeline and
 metrics, checkpoints with resume, export to ONNX with provenance.
 
-A run lives in ``runs/NAME/``: ``config.json`` (resolved settings), ``log.jsonl`` (one
-line per logged step and per validation), ``last.pt`` and ``best.pt`` checkpoints, and
-``model.onnx`` exported from ``best.pt`` at the end.
+A run lives in ``runs/NAME/``: ``config.json`` (the full resolved
+:class:`training.config.TrainConfig`, the options and the provenance), ``log.jsonl`` (one
+line per logged step and per validation), ``last.pt`` and ``best.pt`` checkpoints
+(training/checkpoint.py: tensors and plain values, loaded without unpickling code), and
+``model.onnx`` exported from ``best.pt`` at the end. Every setting comes from the config.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -22,65 +23,9 @@ from typing import Callable
 import numpy as np
 import torch
 
-from puup import defaults
-from training.config import CONFIGS, TrainConfig
-
-# Fraction of the initial learning rate the cosine schedule decays to at the end of a budget.
-LR_FLOOR = 0.05
-# Steps between log lines (loss averaged over them).
-LOG_EVERY = 10
-# Points per validation input and output: the PU-GAN test protocol (2048 -> 8192).
-VAL_INPUT_POINTS = 2048
-# Threads for the exact EMD matching (scipy releases the GIL): 2 halves its time here.
-EMD_WORKERS = 2
-# Seed of the validation inputs and ground truths (fixed, so scores compare across runs).
-VAL_SEED = 1234
-# Fraction of training inputs that are farthest-point subsets of the gt (see puup.defaults).
-FPS_INPUTS = defaults.TRAIN_FPS_INPUTS
-
-
-@dataclass
-class TrainOptions:
-    """What `puup train` was asked to do; `config` names an entry of training.config.CONFIGS."""
-
-    data_dir: Path
-    name: str = "default"
-    runs_dir: Path = Path("runs")
-    config: str = "fast"
-    max_minutes: float | None = None
-    steps: int | None = None
-    resume: bool = False
-    seed: int = 0
-    device: str = "cpu"
-    val_dir: Path | None = None
-    val_every: int = 200
-    batch_size: int | None = None
-    learning_rate: float | None = None
-    loss: str | None = None
-    repulsion_h: float | None = None
-    jitter: float = 0.0
-    noise_max: float = 0.0
-    noise_fraction: float = 0.5
-    val_noise: tuple[float, ...] = ()
-    nonuniform: float = 0.0
-    fps_inputs: float = FPS_INPUTS
-    init: Path | None = None
-    patches_per_mesh: int | None = None
-    cache_dir: Path | None = None
-    threads: int | None = None
-    export: bool = True
-
-    def resolved(self) -> TrainConfig:
-        if self.config not in CONFIGS:
-            raise ValueError(f"unknown config {self.config!r}; choose one of {', '.join(CONFIGS)}")
-        cfg = CONFIGS[self.config]
-        changes = {
-            k: v
-            for k, v in (("batch_size", self.batch_size), ("learning_rate", self.learning_rate), ("loss", self.loss),
-                         ("repulsion_h", self.repulsion_h))
-            if v is not None
-        }
-        return dataclasses.replace(cfg, **changes)
+from puup.errors import InputError
+from training.checkpoint import load_checkpoint, save_checkpoint
+from training.config import ConfigError, TrainConfig, TrainOptions, ValidationConfig
 
 
 @dataclass
@@ -105,8 +50,8 @@ class TorchRunner:
             return self.net(torch.from_numpy(patches).to(self.device)).cpu().numpy()
 
 
-def make_validation_set(val_dir: Path, *, n_input: int = VAL_INPUT_POINTS, rate: int = 4, seed: int = VAL_SEED,
-                        noise: tuple[float, ...] = ()) -> list[dict]:
+def make_validation_set(val_dir: Path, *, n_input: int = ValidationConfig.val_input_points, rate: int = 4,
+                        seed: int = ValidationConfig.val_seed, noise: tuple[float, ...] = ()) -> list[dict]:
     """Per val mesh: normalised mesh, Poisson-disk input (n_input) and gt (rate * n_input).
 
     For each level p in ``noise`` a second item of the mesh has the same input plus Gaussian
@@ -143,7 +88,8 @@ def validate(runner, items: list[dict]) -> dict:
         pred = upsample_points(item["input"], runner).points
         cds.append(chamfer_distance(pred, item["gt"]))
         p2s.append(float(np.mean(point_to_surface(pred, (item["vertices"], item["faces"])))))
-    return {"val_cd": float(np.mean(cds)), "val_p2s": float(np.mean(p2s)), "per_shape_cd": dict(zip((i["name"] for i in items), cds))}
+    return {"val_cd": float(np.mean(cds)), "val_p2s": float(np.mean(p2s)),
+            "per_shape_cd": {item["name"]: float(cd) for item, cd in zip(items, cds)}}
 
 
 def _git_commit() -> str:
@@ -163,6 +109,11 @@ def _data_digest(data_dir: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def _same_network(stored: dict | None, cfg: TrainConfig) -> bool:
+    """Whether a network config read from a file (JSON lists or tuples) is ``cfg.network``."""
+    return json.loads(json.dumps(stored)) == json.loads(json.dumps(cfg.network.to_dict()))
+
+
 def load_onnx_weights(path: Path, cfg: TrainConfig) -> dict:
     """A checkpoint-like dict ``{"model": state_dict, "config", "step"}`` from an exported
     puup model file: its initializers carry the torch parameter names. Reads tensors only
@@ -175,126 +126,118 @@ def load_onnx_weights(path: Path, cfg: TrainConfig) -> dict:
     try:
         info = Model(path, threads=1).info
         graph = onnx.load(str(path)).graph
-    except Exception as exc:
-        raise ValueError(f"--init {path} is not a puup model file ({exc})") from None
-    if info.metadata.get("network") != json.loads(json.dumps(cfg.network.to_dict())):
-        raise ValueError(f"--init {path} has a different network than this recipe; use a model of the same --config")
+    except Exception as exc:  # noqa: BLE001 - onnx and onnxruntime raise many types for other files
+        first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise InputError(f"{path} is not a puup model file ({first_line})") from None
+    if not _same_network(info.metadata.get("network"), cfg):
+        raise ConfigError(f"{{init}} {path} has a different network than this recipe; use a model trained with the same recipe",
+                          params=("init",))
     from training.network import PUNet
 
     names = set(PUNet(cfg.network).state_dict())
     weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in graph.initializer if t.name in names}
     if set(weights) != names:
-        raise ValueError(f"--init {path} lacks weights {sorted(names - set(weights))[:3]}")
+        raise InputError(f"{path} lacks weights {sorted(names - set(weights))[:3]}; it is not a PU-Net of this recipe")
     return {"model": weights, "config": cfg.to_dict(), "step": (info.metadata.get("training") or {}).get("steps")}
 
 
 def load_init_checkpoint(path: Path, cfg: TrainConfig, *, device: str = "cpu") -> dict:
     """The checkpoint at ``path`` (a ``.pt`` written by train, or an exported ``.onnx``
-    model), checked to hold a network of ``cfg``'s shape; raises ValueError naming what differs."""
+    model), tensors and plain values only, checked to hold a network of ``cfg``'s shape.
+
+    Raises InputError naming the file when it is neither, and ConfigError (parameter
+    ``init``) when its network differs from ``cfg.network``.
+    """
     if Path(path).suffix.lower() == ".onnx":
         return load_onnx_weights(Path(path), cfg)
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
-    except Exception as exc:  # torch raises several types for non-checkpoints
-        raise ValueError(f"--init {path} is not a puup training checkpoint ({type(exc).__name__})") from None
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise ValueError(f"--init {path} is not a puup training checkpoint (no model and config)")
-    if ckpt["config"].get("network") != cfg.network.to_dict():
-        raise ValueError(f"--init {path} has a different network than this recipe; use a checkpoint of the same --config")
+    ckpt = load_checkpoint(path, device=device)
+    if not _same_network(ckpt["config"]["network"], cfg):
+        raise ConfigError(f"{{init}} {path} has a different network than this recipe; use a checkpoint of the same recipe",
+                          params=("init",))
     return ckpt
 
 
-def _lr_at(progress: float, base: float) -> float:
-    """Cosine decay from base to LR_FLOOR * base over progress in [0, 1]."""
+def _lr_at(progress: float, base: float, floor: float) -> float:
+    """Cosine decay from base to floor * base over progress in [0, 1]."""
     p = min(max(progress, 0.0), 1.0)
-    return base * (LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * p)))
+    return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
 
 
 def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | None = None, log: Callable[[str], None] = print) -> TrainResult:
     """Run (or resume) a training run; see the module docstring for what it writes.
 
-    The budget is --steps total steps and/or --max-minutes of this invocation, whichever
-    ends first (neither: the config's epochs over the patch set). on_step(step, fraction
-    of the budget done, parts) drives a progress bar.
+    Every setting comes from ``opts.resolved()`` (raises ConfigError naming a bad one).
+    The budget is ``opts.steps`` total steps and/or ``opts.max_minutes`` of this
+    invocation, whichever ends first (neither: the schedule's epochs over the patch set).
+    on_step(step, fraction of the budget done, parts) drives a progress bar.
     """
-    from training.data import PatchSampler, PatchSettings, SamplerSettings, build_patches
+    from training.data import PatchSampler, build_patches
     from training.losses import total_loss
     from training.network import PUNet
 
+    cfg = opts.resolved()
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    cfg = opts.resolved()
-    net_cfg = cfg.network
-    run_dir = Path(opts.runs_dir) / opts.name
+    schedule, loss_cfg, val_cfg = cfg.schedule, cfg.loss, cfg.validation
+    run_dir = opts.run_dir
     last_path = run_dir / "last.pt"
-    if run_dir.exists() and any(run_dir.iterdir()) and not opts.resume:
-        raise FileExistsError(f"run folder {run_dir} exists; pass --resume to continue it or choose another --name")
-    if opts.resume and not last_path.exists():
-        raise FileNotFoundError(f"nothing to resume: {last_path} does not exist")
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    settings_kwargs = {"gt_points": cfg.gt_points}
-    if opts.patches_per_mesh:
-        settings_kwargs["patches_per_mesh"] = opts.patches_per_mesh
-    patch_settings = PatchSettings(**settings_kwargs)
     cache_dir = opts.cache_dir or (Path(opts.runs_dir) / ".cache")
     t_data = time.perf_counter()
-    patch_set = build_patches(opts.data_dir, patch_settings, cache_dir=cache_dir)
+    patch_set = build_patches(opts.data_dir, cfg.patches, cache_dir=cache_dir)
     for skipped in patch_set.skipped:
         log(f"skipped {skipped.path.name}: {skipped.reason}")
     log(f"{len(patch_set.patches)} patches from {opts.data_dir} ({time.perf_counter() - t_data:.1f} s"
         f"{', cached' if patch_set.from_cache else ''})")
-    sampler = PatchSampler(
-        patch_set.patches,
-        SamplerSettings(
-            rate=net_cfg.rate, jitter_sigma=opts.jitter, noise_max=opts.noise_max, noise_fraction=opts.noise_fraction,
-            nonuniform_fraction=opts.nonuniform, fps_fraction=opts.fps_inputs
-        ),
-    )
-    if net_cfg.num_points != sampler.n_in:
-        raise ValueError(f"config {opts.config}: patches give {sampler.n_in} input points, network expects {net_cfg.num_points}")
+    sampler = PatchSampler(patch_set.patches, cfg.sampler)
 
-    torch.manual_seed(opts.seed)
-    model = PUNet(net_cfg).to(opts.device)
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(opts.seed)
+    torch.manual_seed(cfg.seed)
+    model = PUNet(cfg.network).to(opts.device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=schedule.learning_rate, weight_decay=schedule.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
     step, elapsed_before, best = 0, 0.0, {}
     if opts.init is not None and not opts.resume:
         init = load_init_checkpoint(opts.init, cfg, device=opts.device)
         model.load_state_dict(init["model"])
         log(f"initialised from {opts.init} (step {init.get('step')}); optimiser and schedule start fresh")
     if opts.resume:
-        ckpt = torch.load(last_path, map_location=opts.device, weights_only=False)
+        ckpt = load_checkpoint(last_path, device=opts.device)
         model.load_state_dict(ckpt["model"])
         optimiser.load_state_dict(ckpt["optimizer"])
         rng.bit_generator.state = ckpt["rng"]
         step, elapsed_before, best = ckpt["step"], ckpt["elapsed"], ckpt.get("best", {})
         log(f"resumed {run_dir} at step {step} ({elapsed_before / 60:.1f} min trained)")
 
-    steps_per_epoch = max(1, len(sampler) // cfg.batch_size)
-    total_steps = opts.steps if opts.steps is not None else (None if opts.max_minutes else cfg.epochs * steps_per_epoch)
+    steps_per_epoch = max(1, len(sampler) // schedule.batch_size)
+    total_steps = opts.steps if opts.steps is not None else (None if opts.max_minutes else schedule.epochs * steps_per_epoch)
     budget_s = opts.max_minutes * 60 if opts.max_minutes else None
 
-    val_items = make_validation_set(opts.val_dir, rate=net_cfg.rate, noise=tuple(opts.val_noise)) if opts.val_dir else []
+    val_items = make_validation_set(
+        opts.val_dir, n_input=val_cfg.val_input_points, rate=cfg.network.rate, seed=val_cfg.val_seed, noise=val_cfg.val_noise
+    ) if opts.val_dir else []
 
+    # Plain values only (str, int, float, dicts, lists), so checkpoints load with weights_only=True.
     provenance_base = {
         "data": str(opts.data_dir), "data_digest": _data_digest(opts.data_dir), "patches": int(len(sampler)),
-        "recipe": opts.config, "config": cfg.to_dict(), "patch_settings": json.loads(patch_settings.to_json()),
-        "seed": opts.seed, "device": opts.device, "init": str(opts.init) if opts.init else None, "hardware": f"{platform.machine()} {platform.processor() or ''} "
-        f"{torch.get_num_threads()} threads".strip(), "commit": _git_commit(), "torch": torch.__version__,
+        "recipe": opts.recipe, "config": cfg.to_dict(), "seed": cfg.seed, "device": opts.device,
+        "init": str(opts.init) if opts.init else None,
+        "hardware": f"{platform.machine()} {platform.processor() or ''} {torch.get_num_threads()} threads".strip(),
+        "commit": _git_commit(), "torch": str(torch.__version__),
     }
-    (run_dir / "config.json").write_text(json.dumps({"options": {k: str(v) for k, v in vars(opts).items()}, **provenance_base}, indent=2))
+    (run_dir / "config.json").write_text(json.dumps(
+        {"config": cfg.to_dict(), "options": opts.to_dict(), "provenance": {k: v for k, v in provenance_base.items() if k != "config"}},
+        indent=2,
+    ))
     log_file = (run_dir / "log.jsonl").open("a")
 
     def save(path: Path, elapsed: float) -> None:
-        tmp = path.with_suffix(".tmp")
-        torch.save({
+        save_checkpoint(path, {
             "config": cfg.to_dict(), "model": model.state_dict(), "optimizer": optimiser.state_dict(),
             "step": step, "elapsed": elapsed, "rng": rng.bit_generator.state, "best": best,
             "provenance": {**provenance_base, "steps": step, "wall_time_s": round(elapsed, 1)},
             "metrics": {k: v for k, v in best.items() if k != "per_shape_cd"},
-        }, tmp)
-        tmp.replace(path)
+        })
 
     validated_at = -1
 
@@ -324,26 +267,27 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         if (total_steps is not None and step >= total_steps) or (budget_s is not None and elapsed_here >= budget_s):
             break
         for group in optimiser.param_groups:
-            group["lr"] = _lr_at(progress, cfg.learning_rate)
-        batch = sampler.sample_batch(rng, cfg.batch_size)
+            group["lr"] = _lr_at(progress, schedule.learning_rate, schedule.lr_floor)
+        batch = sampler.sample_batch(rng, schedule.batch_size)
         inputs = torch.from_numpy(batch.inputs).to(opts.device)
         gts = torch.from_numpy(batch.gts).to(opts.device)
         pred = model(inputs)
-        loss, parts = total_loss(pred, gts, alpha=cfg.alpha, h=cfg.repulsion_h, kind=cfg.loss, workers=EMD_WORKERS)
+        loss, parts = total_loss(pred, gts, alpha=loss_cfg.alpha, kind=loss_cfg.kind, workers=loss_cfg.emd_workers,
+                                 k=loss_cfg.repulsion_neighbours, h=loss_cfg.repulsion_h)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
         step += 1
         for k, v in {"loss": float(loss.detach()), **{k: float(v) for k, v in parts.items()}}.items():
             running[k] = running.get(k, 0.0) + v
-        if step % LOG_EVERY == 0:
-            avg = {k: v / LOG_EVERY for k, v in running.items()}
+        if step % schedule.log_every == 0:
+            avg = {k: v / schedule.log_every for k, v in running.items()}
             log_file.write(json.dumps({"step": step, "elapsed": round(elapsed_before + elapsed_here, 1), "lr": optimiser.param_groups[0]["lr"], **avg}) + "\n")
             log_file.flush()
             running = {}
         if on_step is not None:
             on_step(step, progress, {"loss": float(loss.detach())})
-        if opts.val_every and step % opts.val_every == 0:
+        if val_cfg.val_every and step % val_cfg.val_every == 0:
             run_validation(elapsed_before + time.perf_counter() - t0)
             save(last_path, elapsed_before + time.perf_counter() - t0)
     elapsed = elapsed_before + time.perf_counter() - t0

@@ -18,6 +18,7 @@ Conventions, shared by every function here:
 - Chamfer (for the ablation) is squared: mean squared nearest distance pred→gt plus gt→pred.
 - Neighbours and matchings are found without gradient (scipy on detached float64
   copies); distances are then recomputed differentiably from the tensors.
+- Every default (alpha, k, h, EMD threads) is that of :class:`training.config.LossConfig`.
 """
 
 from __future__ import annotations
@@ -27,19 +28,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-# Weight of the repulsion term in the total loss: the paper's alpha.
-REPULSION_WEIGHT = 0.01
-# Neighbours per point in the repulsion term: the paper's k.
-REPULSION_NEIGHBOURS = 5
-# Repulsion kernel width h in w(r) = exp(-r^2 / h^2), in normalised patch units: the paper's 0.03.
-REPULSION_H = 0.03
-# Squared distances are clamped to this before sqrt: coincident points get a zero, not NaN, gradient
-# (as in PU-Net's code).
-MIN_SQUARED_DISTANCE = 1e-12
-# Threads for the per-patch EMD matchings; scipy's linear_sum_assignment releases the GIL (2 on 2 cores: 1.8x).
-EMD_WORKERS = 1
-# Reconstruction loss kinds total_loss accepts.
-LOSS_KINDS = ("emd", "chamfer")
+from training.config import LOSS_KINDS, MIN_SQUARED_DISTANCE, LossConfig
 
 
 class LossParts(NamedTuple):
@@ -81,7 +70,7 @@ def _to_numpy(points) -> np.ndarray:
 # --- EMD ---------------------------------------------------------------------------------------
 
 
-def emd_matching(pred: np.ndarray, gt: np.ndarray, *, workers: int = EMD_WORKERS) -> np.ndarray:
+def emd_matching(pred: np.ndarray, gt: np.ndarray, *, workers: int = LossConfig.emd_workers) -> np.ndarray:
     """The optimal bijection per patch: ``sigma (B, M) int64``, pred[b, i] ↔ gt[b, sigma[b, i]].
 
     ``pred, gt: (B, M, 3)`` numpy arrays (or tensors, detached), converted to float64.
@@ -123,7 +112,7 @@ def emd_loss(
     gt: torch.Tensor,
     matching: np.ndarray | torch.Tensor | None = None,
     *,
-    workers: int = EMD_WORKERS,
+    workers: int = LossConfig.emd_workers,
 ) -> torch.Tensor:
     """Earth mover's distance: mean Euclidean distance (not squared) over the optimal pairing.
 
@@ -195,7 +184,7 @@ def _gather_neighbours(points: torch.Tensor, index: np.ndarray) -> torch.Tensor:
     return torch.gather(points, 1, idx).reshape(b, m, k, 3)
 
 
-def repulsion_loss(pred: torch.Tensor, *, k: int = REPULSION_NEIGHBOURS, h: float = REPULSION_H) -> torch.Tensor:
+def repulsion_loss(pred: torch.Tensor, *, k: int = LossConfig.repulsion_neighbours, h: float = LossConfig.repulsion_h) -> torch.Tensor:
     """The paper's repulsion term, averaged: ``-mean_{b,i,i' in K(i)} r exp(-r^2 / h^2)``, ``r = |x_i' - x_i|``.
 
     ``pred: (B, M, 3)`` float tensor; ``k`` nearest other points per point (found without
@@ -209,7 +198,7 @@ def repulsion_loss(pred: torch.Tensor, *, k: int = REPULSION_NEIGHBOURS, h: floa
     return -(r * torch.exp(-(r**2) / h**2)).mean()
 
 
-def repulsion_loss_naive(pred: torch.Tensor, *, k: int = REPULSION_NEIGHBOURS, h: float = REPULSION_H) -> torch.Tensor:
+def repulsion_loss_naive(pred: torch.Tensor, *, k: int = LossConfig.repulsion_neighbours, h: float = LossConfig.repulsion_h) -> torch.Tensor:
     """Reference for :func:`repulsion_loss`: dense pairwise distances and torch.topk (O(M^2) memory)."""
     _check_points("pred", pred)
     r2 = ((pred[:, :, None, :] - pred[:, None, :, :]) ** 2).sum(-1)
@@ -263,12 +252,12 @@ def total_loss(
     pred: torch.Tensor,
     gt: torch.Tensor,
     *,
-    alpha: float = REPULSION_WEIGHT,
-    kind: str = "emd",
+    alpha: float = LossConfig.alpha,
+    kind: str = LossConfig.kind,
     matching: np.ndarray | None = None,
-    workers: int = EMD_WORKERS,
-    k: int = REPULSION_NEIGHBOURS,
-    h: float = REPULSION_H,
+    workers: int = LossConfig.emd_workers,
+    k: int = LossConfig.repulsion_neighbours,
+    h: float = LossConfig.repulsion_h,
 ) -> LossParts:
     """PU-Net's joint loss ``L_rec + alpha * L_rep`` (weight decay is the optimiser's job).
 

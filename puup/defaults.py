@@ -152,3 +152,32 @@ POISSON_THREADS = 1
 # Fraction of training inputs that are farthest-point subsets of the gt (the rest uniform random ones): evenly
 # spaced inputs (Poisson-disk tests, resampled scans) and random ones (raw scans) both occur, so both are trained.
 TRAIN_FPS_INPUTS = 0.5
+
+# --- chunked mode (puup.chunks) -------------------------------------------------------
+# Input points above which `puup upsample` switches to chunks by itself (with a note on stderr): the whole-cloud
+# path peaks at ~930 MiB per 1M input points at x4 (docs/benchmarks.md, issue 6), so 4M is ~3.7 GiB, which fits an
+# 8 GiB machine beside other work; above it peak memory would keep growing with the input.
+CHUNK_POINT_BUDGET = 4_000_000
+# Input points per chunk core when --chunk-size is not given: a task on 250k points (plus its halo) peaks near
+# 400 MiB, so a few workers fit on any machine, and there are enough chunks to keep them busy.
+CHUNK_TARGET_POINTS = 250_000
+# Default --buffer in patch radii (the median distance from a point to its patch_size-th neighbour): the issue's
+# "at least one patch radius". On autzen_trim.las (issue 12 protocol, 12 chunks of 300 m, seeds 0-2) 1 radius gave
+# Chamfer 4.826-4.853 against the whole cloud's 4.816-4.841 and no seam (docs/benchmarks.md); 2 radii (which would
+# hold the whole of every core point's owner patch) gave 4.882-4.925, 1.2-2.0 % worse for 1.3-1.9x the time.
+CHUNK_BUFFER_RADII = 1.0
+# Chunks are cut over XY (columns through the whole height) when the cloud's z extent is at most this fraction of
+# its larger xy extent, as in airborne and street LiDAR; LAS/LAZ input always is. Otherwise over XYZ.
+CHUNK_FLAT_RATIO = 0.25
+# Rows per block of every streaming pass (reading, sorting by cell, merging): ~40 MB of x y z and attributes.
+CHUNK_READ_POINTS = 1 << 20
+# Most grid cells accepted (8 bytes of offsets each): more means --chunk-size was given in the wrong units.
+CHUNK_MAX_CELLS = 10_000_000
+# The default buffer's patch radius is measured on this many points of each of this many cells.
+CHUNK_RADIUS_CELLS = 8
+CHUNK_RADIUS_POINTS = 256
+# Retries of a chunk task that raised; a task whose worker died is rescheduled by Dask itself (up to its
+# distributed.scheduler.allowed-failures, 3 by default).
+CHUNK_RETRIES = 2
+# Seconds to wait for the --scheduler to answer, and for it to have a worker.
+CHUNK_SCHEDULER_TIMEOUT_S = 5.0

@@ -71,6 +71,7 @@ def print_json(obj) -> None:
 INPUT_PANEL = "Input"
 MODEL_PANEL = "Model"
 OUTPUT_PANEL = "Output"
+CHUNK_PANEL = "Chunks (scans bigger than memory)"
 
 
 def _format_rate(rate: float) -> str:
@@ -145,11 +146,29 @@ def upsample(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=OUTPUT_PANEL),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout instead of the path.", rich_help_panel=OUTPUT_PANEL),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
+    chunk_size: Optional[float] = typer.Option(
+        None, "--chunk-size", help="Upsample in chunks of this edge, in the cloud's units (metres for a georeferenced scan), "
+        "each with a halo of --buffer [default: chunked only above puup.defaults.CHUNK_POINT_BUDGET points].",
+        rich_help_panel=CHUNK_PANEL, show_default=False,
+    ),
+    buffer: Optional[float] = typer.Option(
+        None, "--buffer", help="Halo width around each chunk, in the cloud's units [default: one patch radius at the cloud's density].",
+        rich_help_panel=CHUNK_PANEL, show_default=False,
+    ),
+    workers: Optional[int] = typer.Option(
+        None, "--workers", min=1, help="Run the chunks on a Dask LocalCluster of this many processes (pip install 'puup[dask]').",
+        rich_help_panel=CHUNK_PANEL, show_default=False,
+    ),
+    scheduler: Optional[str] = typer.Option(
+        None, "--scheduler", help="Run the chunks on the Dask cluster at this address, e.g. tcp://host:8786 (docs/usage.md).",
+        rich_help_panel=CHUNK_PANEL, show_default=False,
+    ),
 ):
     """Upsample a point cloud with PU-Net: tile, infer, merge by FPS, repeat.
 
     Example: puup upsample scan.ply            (x4 with the bundled model, writes scan_x4.ply)
              puup upsample scan.pcd --iters 2  (x16 in two passes)
+             puup upsample big.laz --chunk-size 500 --workers 2  (in 500 m chunks on 2 processes)
     """
     import time
 
@@ -162,6 +181,15 @@ def upsample(
         if output is not None:
             point_format(output)
         net = _load_model(model, precision, threads=threads, device=device)
+        from puup.chunks import chunked_mode_note
+
+        note = chunked_mode_note(input, asked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)))
+        if note is not None:
+            return _upsample_chunked(
+                input, output, net, note, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, threads=threads,
+                xyz_only=xyz_only, force=force, reconstruct=reconstruct, quiet=quiet, as_json=as_json,
+                chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
+            )
         cloud = read_points(input)
         plans = plan_passes(len(cloud.points), net.rate, rate=rate, iters=iters)
         total_rate = rate if rate is not None else plans[-1].n_out / len(cloud.points)
@@ -221,6 +249,51 @@ def upsample(
                 sys.stdout.write(f"{mesh.path}\n")
             if not quiet:
                 err_console.print(mesh.summary())
+
+
+def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, rate, iters, seed, refine, spread, threads,
+                      xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers, scheduler) -> None:
+    """`puup upsample` in chunks (puup.chunks): notes and a progress bar of chunks on stderr, the path or JSON on stdout."""
+    from puup.chunks import UpsampleOptions, upsample_file_chunked
+
+    if reconstruct:
+        raise InputError("--reconstruct does not run on a chunked cloud; mesh a part of the output with puup reconstruct")
+    total_rate = rate if rate is not None else float(net.rate ** (iters or 1))
+    out_path = output if output is not None else _default_output(input, total_rate)
+    if note and not quiet:
+        err_console.print(f"Note: {note}", soft_wrap=True)
+    progress = _start_progress(quiet)
+    task = progress.add_task("chunks", total=None) if progress is not None else None
+
+    def on_chunk(done: int, total: int) -> None:
+        if progress is not None:
+            progress.update(task, completed=done, total=total)
+
+    def on_note(message: str) -> None:
+        if not quiet:
+            (progress.console if progress is not None else err_console).print(message, soft_wrap=True)
+
+    options = UpsampleOptions(rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, xyz_only=xyz_only, threads=threads, device=net.device)
+    try:
+        result = upsample_file_chunked(
+            input, out_path, model_path=net.path, chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
+            options=options, force=force, on_note=on_note, on_chunk=on_chunk,
+        )
+    finally:
+        if progress is not None:
+            progress.stop()
+    if as_json:
+        print_json(result.as_dict())
+    else:
+        sys.stdout.write(f"{result.output}\n")
+    if not quiet:
+        for line in result.notes:
+            err_console.print(f"[yellow]Warning:[/yellow] {line}", soft_wrap=True)
+        resumed = f", {result.resumed_chunks} resumed" if result.resumed_chunks else ""
+        err_console.print(
+            f"Wrote {result.output} ({result.output_points:,} points = x{result.output_points / result.input_points:.3g} of "
+            f"{result.input_points:,}; {result.chunks} chunks{resumed}, {result.engine}; {result.seconds:.1f} s)"
+        )
 
 
 @app.command(no_args_is_help=False)

@@ -1,0 +1,512 @@
+"""puup.chunks: grid and plan, the index (streaming readers), ownership, quality and seam
+against a whole-cloud run, determinism over workers, resume, a killed worker, and errors."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from typer.testing import CliRunner
+
+from puup import chunks, defaults
+from puup.chunks import Grid, UpsampleOptions
+from puup.cli import app
+from puup.errors import InputError, PuupError
+from puup.io import read_points, write_points
+from puup.model import default_model_path
+
+
+def terrain(n: int, seed: int, *, width: float = 100.0, depth: float = 100.0) -> np.ndarray:
+    """A LiDAR-like patch of ground: uniform in xy (metres, georeferenced), a smooth height field."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 1, size=(n, 2)) * [width, depth]
+    z = 3 * np.sin(xy[:, 0] / 12) * np.cos(xy[:, 1] / 17) + 0.02 * xy[:, 0]
+    return np.column_stack([xy + [500_000.0, 4_000_000.0], z + 100.0])
+
+
+def colours(n: int) -> dict:
+    rng = np.random.default_rng(5)
+    return {"colors": rng.integers(0, 256, size=(n, 3), dtype=np.uint8), "intensity": rng.uniform(0, 900, n).astype(np.float32)}
+
+
+@pytest.fixture
+def cloud_file(tmp_path):
+    """A 1,500-point terrain with colours and intensity, as binary PLY."""
+    points = terrain(1500, 0)
+    return write_points(tmp_path / "scan.ply", points, attributes=colours(len(points)))
+
+
+@pytest.fixture(scope="module")
+def tiny_path(tiny_model):
+    return tiny_model[1]
+
+
+def run(src: Path, out: Path, model: Path, **kwargs) -> chunks.ChunkedResult:
+    kwargs.setdefault("chunk_size", 50.0)
+    kwargs.setdefault("buffer", 20.0)
+    return chunks.upsample_file_chunked(src, out, model_path=model, **kwargs)
+
+
+# ------------------------------------------------------------------ grid and plan
+
+
+def test_grid_hand_case():
+    bounds = np.array([[0.5, 0.0, 0.0], [9.5, 4.0, 1.0]])
+    grid = chunks.make_grid(bounds, 2.0, 2)
+    assert grid == Grid((0.0, 0.0), 2.0, (5, 3))
+    pts = np.array([[0.5, 0.0, 0], [1.99, 3.99, 0], [2.0, 2.0, 0], [9.5, 4.0, 0], [-100.0, 50.0, 0]])
+    # cells (0,0) (0,1) (1,1) (4,2) and, clipped into the edge cells, (0,2)
+    assert chunks.Grid.cell_of(grid, pts).tolist() == [0, 1, 4, 14, 2]
+    lo, hi = grid.core_bounds((0, 1))
+    assert lo.tolist() == [-np.inf, 2.0] and hi.tolist() == [2.0, 4.0]
+    lo, hi = grid.core_bounds((4, 2))
+    assert lo.tolist() == [8.0, 4.0] and hi.tolist() == [np.inf, np.inf]
+
+
+def test_grid_is_aligned_to_multiples_of_the_size():
+    grid = chunks.make_grid(np.array([[636_001.7, 848_935.2, 406.0], [637_179.2, 849_497.9, 520.5]]), 200.0, 2)
+    assert grid.origin == (636_000.0, 848_800.0) and grid.shape == (6, 4)
+
+
+@pytest.mark.parametrize("value,want", [(0.96, 1.0), (1.0, 1.0), (1.3, 1.2), (1.36, 1.5), (3.4, 3.0), (1230.0, 1200.0), (0.009, 0.01)])
+def test_round_nice(value, want):
+    assert chunks._round_nice(value) == pytest.approx(want)
+
+
+def test_default_chunk_size_targets_the_point_count(monkeypatch):
+    monkeypatch.setattr(defaults, "CHUNK_TARGET_POINTS", 10_000)
+    bounds = np.array([[0.0, 0.0, 0.0], [1000.0, 1000.0, 50.0]])
+    # 1M points over 1 km^2: 10k points in 100 m x 100 m
+    assert chunks.default_chunk_size(bounds, 1_000_000, 2) == 100.0
+    assert chunks.default_chunk_size(bounds, 4_000_000, 2) == 50.0
+    assert chunks.default_chunk_size(bounds, 5_000, 2) == 1000.0  # smaller than one chunk: one chunk
+
+
+@pytest.mark.parametrize(
+    "extent,is_las,want", [((100, 80, 10), False, 2), ((100, 80, 30), False, 3), ((1, 1, 1), False, 3), ((1, 1, 1), True, 2)]
+)
+def test_choose_axes(extent, is_las, want):
+    assert chunks.choose_axes(np.array([[0, 0, 0], extent], float), is_las=is_las) == want
+
+
+def test_make_grid_errors():
+    bounds = np.array([[0.0, 0, 0], [1000.0, 1000, 0]])
+    with pytest.raises(InputError, match="--chunk-size must be a number > 0, got 0"):
+        chunks.make_grid(bounds, 0.0, 2)
+    with pytest.raises(InputError, match="more than 10,000,000; the size is in the cloud's own units"):
+        chunks.make_grid(bounds, 0.1, 2)
+
+
+# ------------------------------------------------------------------ the index
+
+
+def _sorted_rows(points, attributes):
+    order = np.lexsort(points.T[::-1])
+    return points[order], {k: v[order] for k, v in attributes.items()}
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".las", ".laz", ".xyz", ".pcd"])
+def test_index_holds_every_point_sorted_by_cell(tmp_path, monkeypatch, suffix):
+    points = terrain(1200, 1)
+    attributes = {} if suffix == ".xyz" else colours(len(points))
+    src = write_points(tmp_path / f"in{suffix}", points, attributes=attributes)
+    want = read_points(src)
+    monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", 500)  # several blocks per pass
+    real_read = chunks.read_points
+    if suffix in (".ply", ".las", ".laz"):  # streamed: the input itself is never read whole
+
+        def no_whole_read(path):
+            assert Path(path) != src, f"{src} was read whole"
+            return real_read(path)
+
+        monkeypatch.setattr(chunks, "read_points", no_whole_read)
+    work = tmp_path / "work"
+    work.mkdir()
+    index = chunks.build_index(src, work, chunk_size=30.0)
+    assert index.grid.axes == 2 and index.n_points == len(points)
+    table = np.asarray(index.table())
+    got = chunks.table_points(table)
+    cells = index.grid.cell_of(got)
+    assert np.all(np.diff(cells) >= 0)
+    assert np.array_equal(np.repeat(np.arange(index.grid.n_cells), np.diff(index.offsets)), cells)
+    got_sorted, got_attr = _sorted_rows(got, chunks.table_attributes(table))
+    want_sorted, want_attr = _sorted_rows(want.points, want.attributes)
+    assert np.array_equal(got_sorted, want_sorted)
+    assert sorted(got_attr) == sorted(want_attr)
+    for key in want_attr:
+        assert np.array_equal(got_attr[key], want_attr[key]), key
+    if suffix in (".las", ".laz"):
+        assert index.source["las_scale"] == want.source["las_scale"]
+        assert index.source["las_color_depth"] == want.source["las_color_depth"]
+    assert chunks.load_index(work).offsets.tolist() == index.offsets.tolist()
+
+
+def test_las_colour_depth_is_decided_over_the_whole_file(tmp_path, monkeypatch):
+    # 16-bit colours where the first block happens to be dark (all <= 255): read_points takes the
+    # high byte for every point, and so must the blockwise reader.
+    import laspy
+
+    points = terrain(1000, 2)
+    header = laspy.LasHeader(version="1.2", point_format=2)
+    header.scales, header.offsets = [0.001] * 3, np.floor(points.min(axis=0))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    rgb = np.full((1000, 3), 200, np.uint16)
+    rgb[600:] = 40_000
+    las.red, las.green, las.blue = rgb.T
+    src = tmp_path / "deep.las"
+    las.write(str(src))
+    monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", 500)
+    work = tmp_path / "w"
+    work.mkdir()
+    index = chunks.build_index(src, work, chunk_size=1000.0)
+    got = np.sort(chunks.table_attributes(np.asarray(index.table()))["colors"][:, 0])
+    assert np.array_equal(got, np.sort(read_points(src).attributes["colors"][:, 0]))
+    assert index.source["las_color_depth"] == 16
+
+
+def test_plan_partitions_the_points(tmp_path, cloud_file, tiny_path):
+    work = tmp_path / "w"
+    work.mkdir()
+    index = chunks.build_index(cloud_file, work, chunk_size=40.0)
+    specs = chunks.plan_chunks(index, buffer=15.0, model_path=tiny_path, options=UpsampleOptions(), work_dir=work, part_suffix=".ply")
+    assert [s.chunk_id for s in specs] == list(range(len(specs))) and len(specs) == 9
+    cores = np.concatenate([np.arange(*s.core_rows) for s in specs])
+    assert np.array_equal(np.sort(cores), np.arange(index.n_points))  # every point in exactly one core
+    table = np.asarray(index.table())
+    all_points = chunks.table_points(table)
+    for spec in specs:
+        rows, is_core = chunks.load_chunk(spec)
+        pts = chunks.table_points(rows)
+        lo, hi = np.asarray(spec.halo_lo), np.asarray(spec.halo_hi)
+        inside = np.all((all_points[:, :2] >= lo) & (all_points[:, :2] < hi), axis=1)
+        assert len(pts) == inside.sum()  # the halo is exactly the points within the buffer
+        assert is_core.sum() == spec.core_rows[1] - spec.core_rows[0]
+
+
+@pytest.mark.parametrize("buffer,match", [(0.0, "--buffer must be a number > 0, got 0"), (41.0, "--buffer 41 is larger than --chunk-size 40")])
+def test_plan_rejects_bad_buffers(tmp_path, cloud_file, tiny_path, buffer, match):
+    work = tmp_path / "w"
+    work.mkdir()
+    index = chunks.build_index(cloud_file, work, chunk_size=40.0)
+    with pytest.raises(InputError, match=match):
+        chunks.plan_chunks(index, buffer=buffer, model_path=tiny_path, options=UpsampleOptions(), work_dir=work, part_suffix=".ply")
+
+
+def test_patch_radius_matches_the_density(tmp_path):
+    # 4,000 points on 100 m x 100 m: 256 neighbours cover pi r^2 = 256 / 0.4 m^-2, r = 14.3 m
+    src = write_points(tmp_path / "t.ply", terrain(4000, 3))
+    work = tmp_path / "w"
+    work.mkdir()
+    radius = chunks.estimate_patch_radius(chunks.build_index(src, work, chunk_size=50.0), 256)
+    assert radius == pytest.approx(14.3, rel=0.1)
+    with pytest.raises(InputError, match="--chunk-size 2 is too small for this cloud"):
+        shutil.rmtree(work)
+        work.mkdir()
+        chunks.estimate_patch_radius(chunks.build_index(src, work, chunk_size=2.0), 256)
+
+
+# ------------------------------------------------------------------ tasks: ownership, quality, seam
+
+
+def test_every_new_point_is_owned_by_exactly_one_chunk(tmp_path, cloud_file, tiny_path):
+    work = tmp_path / "w"
+    work.mkdir()
+    index = chunks.build_index(cloud_file, work, chunk_size=40.0)
+    specs = chunks.plan_chunks(index, buffer=20.0, model_path=tiny_path, options=UpsampleOptions(), work_dir=work, part_suffix=".ply")
+    inputs = chunks.table_points(np.asarray(index.table()))
+    owner_of_row = np.repeat(np.arange(len(specs)), [s.core_rows[1] - s.core_rows[0] for s in specs])
+    tree = cKDTree(inputs)
+    total = 0
+    for spec in specs:
+        result = chunks.run_chunk(spec)
+        kept = read_points(spec.part_path).points
+        assert result.count == len(kept) and result.sha256 == chunks.file_sha256(spec.part_path)
+        # the chunk kept exactly the new points whose nearest input point (in the whole cloud) is in its core
+        assert np.all(owner_of_row[tree.query(kept)[1]] == spec.chunk_id)
+        total += len(kept)
+    assert total == pytest.approx(4 * len(inputs), rel=0.1)  # untrained model: the bundled one is within 1 %
+
+
+def test_chunked_quality_and_seam_match_the_whole_cloud(tmp_path):
+    """The bundled model on 3,000 points of terrain (150 m x 50 m, three 50 m chunks, the default buffer).
+
+    Measured over seeds 0-3: Chamfer to a dense sampling of the surface, whole cloud
+    3.509e-5-3.548e-5 (its own seed spread 1.1 %), chunked / whole 0.995-1.026, so the
+    tolerance is 4 % at this size (the issue's 1 % is met at scale: docs/benchmarks.md).
+    Mean spacing within one buffer of an inner border / away 1.008-1.016, within 2 m
+    1.025-1.037 (whole cloud: 1.011-1.021 and 1.050-1.056).
+    """
+    from puup.metrics import chamfer_distance
+    from puup.model import Model
+    from puup.upsample import upsample_points
+
+    points = terrain(3000, 0, width=150, depth=50)
+    reference = terrain(48_000, 1, width=150, depth=50)
+    src = write_points(tmp_path / "t.ply", points)
+    result = run(src, tmp_path / "t_x4.ply", default_model_path(), chunk_size=50.0, buffer=None)
+    assert result.chunks == 3 and result.axes == "XY"
+    assert result.buffer == pytest.approx(14.3, rel=0.1)  # one patch radius at 0.4 points / m^2
+    chunked = read_points(result.output).points
+    whole = upsample_points(points, Model()).points
+    cd_chunked, cd_whole = chamfer_distance(chunked, reference), chamfer_distance(whole, reference)
+    print(f"CD chunked {cd_chunked:.4g} whole {cd_whole:.4g}")
+    assert cd_chunked == pytest.approx(cd_whole, rel=0.04)
+    assert len(chunked) == pytest.approx(len(whole), rel=0.01)
+    grid = chunks.make_grid(np.stack([points.min(axis=0), points.max(axis=0)]), 50.0, 2)
+    for width in (result.buffer, 2.0):  # one buffer (the issue's band), and about one input spacing
+        seam = chunks.seam_spacing(chunked, grid, width)
+        base = chunks.seam_spacing(whole, grid, width)
+        print(f"band {width:.3g}: chunked near/away {seam.ratio:.3f}, whole {base.ratio:.3f}")
+        assert 0.9 <= seam.ratio <= 1.1
+
+
+def test_seam_spacing_hand_case():
+    grid = Grid((0.0,), 10.0, (2,))
+    line = np.array([[x, 0.0, 0.0] for x in (1.0, 3.0, 5.0, 9.0, 9.5, 10.0, 10.5, 15.0, 17.0, 19.0)])
+    seam = chunks.seam_spacing(line, grid, 1.0)  # near the face at x = 10: 9.0, 9.5, 10.0, 10.5
+    assert seam.near == pytest.approx(0.5) and seam.away == pytest.approx(2.0) and seam.fraction_near == 0.4
+    with pytest.raises(ValueError, match="no points away from"):
+        chunks.seam_spacing(line, grid, 100.0)
+
+
+# ------------------------------------------------------------------ merge
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".las", ".laz", ".xyz", ".pts", ".pcd"])
+def test_merge_equals_one_write(tmp_path, suffix):
+    points = terrain(900, 4)
+    attributes = colours(len(points))
+    source = read_points(write_points(tmp_path / "src.las", points, attributes=attributes)).source
+    part_suffix = chunks.part_suffix(Path("x" + suffix))
+    parts = []
+    for i, rows in enumerate((slice(0, 300), slice(300, 300), slice(300, 900))):
+        part = tmp_path / f"p{i}{part_suffix}"
+        if len(points[rows]):
+            write_points(part, points[rows], attributes={k: v[rows] for k, v in attributes.items()}, source=source)
+        else:
+            part.write_bytes(b"")
+        parts.append(part)
+    merged = chunks.merge_parts(parts, tmp_path / f"merged{suffix}")
+    whole = write_points(tmp_path / f"whole{suffix}", points, attributes=attributes, source=source)
+    assert merged.n_points == 900 and merged.streamed == (suffix != ".pcd")
+    if suffix in (".ply", ".xyz", ".pts", ".las"):
+        assert merged.path.read_bytes() == whole.read_bytes()
+    a, b = read_points(merged.path), read_points(whole)
+    assert np.array_equal(a.points, b.points) and sorted(a.attributes) == sorted(b.attributes)
+    assert a.source == b.source
+
+
+def test_merge_refuses_when_no_part_has_points(tmp_path):
+    (tmp_path / "p.ply").write_bytes(b"")
+    with pytest.raises(PuupError, match="no chunk produced any points"):
+        chunks.merge_parts([tmp_path / "p.ply"], tmp_path / "out.ply")
+
+
+# ------------------------------------------------------------------ runs: determinism, resume, faults
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory, tiny_path):
+    """The in-process chunked output of a 1,500-point terrain, and its input."""
+    folder = tmp_path_factory.mktemp("reference")
+    points = terrain(1500, 0)
+    src = write_points(folder / "scan.ply", points, attributes=colours(len(points)))
+    result = run(src, folder / "scan_x4.ply", tiny_path)
+    return src, result.output.read_bytes(), result
+
+
+def test_in_process_run_writes_the_output_and_removes_its_work(reference_run):
+    src, data, result = reference_run
+    assert result.chunks == 4 and result.resumed_chunks == 0 and result.engine == "in-process"
+    assert not chunks.work_dir_for(result.output).exists()
+    cloud = read_points(result.output)
+    assert len(cloud.points) == result.output_points and sorted(cloud.attributes) == ["colors", "intensity"]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A LocalCluster of 2 single-threaded worker processes (the tests use its address, as --scheduler)."""
+    distributed = pytest.importorskip("dask.distributed")
+    import logging
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=":0", silence_logs=logging.ERROR) as c:
+        yield c
+
+
+def test_one_and_two_workers_give_the_same_bytes(tmp_path, reference_run, tiny_path, cluster):
+    src, data, _ = reference_run
+    one = run(src, tmp_path / "one.ply", tiny_path, workers=1)
+    two = run(src, tmp_path / "two.ply", tiny_path, scheduler=cluster.scheduler_address)
+    assert one.engine == "LocalCluster(1)" and len(one.worker_peak_rss_mib) == 1
+    assert len(two.worker_peak_rss_mib) == 2  # both workers ran chunks and reported their peak memory
+    assert one.output.read_bytes() == data and two.output.read_bytes() == data
+
+
+def _kill_first_attempt(spec, *, marker_dir: str):
+    """Chunk 1's first attempt kills its own worker process (a crash, not an exception)."""
+    marker = Path(marker_dir) / f"chunk-{spec.chunk_id}.tried"
+    if spec.chunk_id == 1 and not marker.exists():
+        marker.touch()
+        os._exit(1)
+    return chunks.run_chunk(spec)
+
+
+def test_a_killed_worker_loses_and_duplicates_nothing(tmp_path, reference_run, tiny_path, cluster):
+    import cloudpickle
+
+    src, data, _ = reference_run
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    try:
+        task = functools.partial(_kill_first_attempt, marker_dir=str(tmp_path))
+        result = run(src, tmp_path / "out.ply", tiny_path, scheduler=cluster.scheduler_address, task=task)
+    finally:
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+    assert (tmp_path / "chunk-1.tried").exists()
+    assert result.output.read_bytes() == data  # every chunk exactly once, in order
+
+
+class Interrupt(RuntimeError):
+    pass
+
+
+def _fail_on(chunk_id: int, calls: list):
+    """A task that records the chunks it is called for and raises on ``chunk_id``."""
+    real = chunks.run_chunk
+
+    def task(spec):
+        calls.append(spec.chunk_id)
+        if spec.chunk_id == chunk_id:
+            raise Interrupt("simulated crash")
+        return real(spec)
+
+    return task
+
+
+def test_resume_skips_finished_chunks_and_gives_the_same_bytes(tmp_path, reference_run, tiny_path):
+    src, data, _ = reference_run
+    out = tmp_path / "out.ply"
+    calls: list = []
+    with pytest.raises(PuupError, match=r"chunk 2 failed \(Interrupt: simulated crash\); 1 of 4 chunks failed"):
+        run(src, out, tiny_path, task=_fail_on(2, calls))
+    assert calls == [0, 1, 2, 3] and not out.exists()  # no output unless every chunk is present
+    manifest = json.loads((chunks.work_dir_for(out) / chunks.MANIFEST_NAME).read_text())
+    assert sorted(manifest["chunks"]) == ["0", "1", "3"]
+    calls.clear()
+    result = run(src, out, tiny_path, task=_fail_on(-1, calls))
+    assert calls == [2] and result.resumed_chunks == 3
+    assert out.read_bytes() == data
+
+
+def test_a_corrupt_part_is_run_again(tmp_path, reference_run, tiny_path):
+    src, data, _ = reference_run
+    out = tmp_path / "out.ply"
+    with pytest.raises(PuupError):
+        run(src, out, tiny_path, task=_fail_on(3, []))
+    (chunks.work_dir_for(out) / "part-000001.ply").write_bytes(b"garbage")
+    calls: list = []
+    run(src, out, tiny_path, task=_fail_on(-1, calls))
+    assert calls == [1, 3] and out.read_bytes() == data
+
+
+def test_resume_refuses_a_changed_input_or_other_arguments(tmp_path, cloud_file, tiny_path):
+    out = tmp_path / "out.ply"
+    with pytest.raises(PuupError):
+        run(cloud_file, out, tiny_path, task=_fail_on(0, []))
+    with pytest.raises(InputError, match=r"holds a run with other arguments \(buffer, seed\); rerun with the same"):
+        run(cloud_file, out, tiny_path, buffer=25.0, options=UpsampleOptions(seed=3))
+    os.utime(cloud_file, ns=(1, 1))
+    with pytest.raises(InputError, match=r"input .*scan.ply changed since the run in .*out.ply.parts began"):
+        run(cloud_file, out, tiny_path)
+    assert not out.exists()
+
+
+def test_check_workers_names_workers_without_puup_or_access(tmp_path):
+    class FakeClient:
+        def __init__(self, imports, access):
+            self.answers = {exec: imports, os.access: access}
+
+        def run(self, function, *args, on_error="raise"):
+            return self.answers[function]
+
+    ok = {"tcp://a:1": None, "tcp://b:1": None}
+    chunks.check_workers(FakeClient(ok, {"tcp://a:1": True, "tcp://b:1": True}), tmp_path)
+    with pytest.raises(InputError, match=r"Dask workers tcp://b:1 cannot import puup; install the same puup"):
+        chunks.check_workers(FakeClient({"tcp://a:1": None, "tcp://b:1": ModuleNotFoundError("puup")}, {}), tmp_path)
+    with pytest.raises(InputError, match=r"Dask workers tcp://a:1 cannot write .*; put the output on a file system"):
+        chunks.check_workers(FakeClient(ok, {"tcp://a:1": False, "tcp://b:1": True}), tmp_path)
+
+
+# ------------------------------------------------------------------ command line
+
+
+def invoke(*args):
+    return CliRunner().invoke(app, ["upsample", *map(str, args)])
+
+
+def test_cli_chunked_run(tmp_path, cloud_file, tiny_path, reference_run):
+    out = tmp_path / "out.ply"
+    res = invoke(cloud_file, "-m", tiny_path, "--chunk-size", 50, "--buffer", 20, "-o", out)
+    assert res.exit_code == 0, res.output
+    assert res.stdout.strip() == str(out)
+    assert "4 chunks (2 x 2 grid over XY: z extent small), chunk size 50, buffer 20" in res.stderr
+    assert "Wrote " in res.stderr and out.read_bytes() == reference_run[1]
+
+
+def test_cli_switches_to_chunks_above_the_budget(tmp_path, cloud_file, tiny_path, monkeypatch):
+    monkeypatch.setattr(defaults, "CHUNK_POINT_BUDGET", 1000)
+    res = invoke(cloud_file, "-m", tiny_path, "-o", tmp_path / "o.ply", "--json")
+    assert res.exit_code == 0, res.output
+    assert "has about 1,500 points, more than 1,000 (puup.defaults.CHUNK_POINT_BUDGET); upsampling it in chunks" in res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["chunks"] >= 1 and summary["buffer"] <= summary["chunk_size"]
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--chunk-size", "0"], "Error: --chunk-size must be a number > 0, got 0"),
+        (["--chunk-size", "50", "--buffer", "-1"], "Error: --buffer must be a number > 0, got -1"),
+        (["--chunk-size", "10", "--buffer", "20"], "Error: --buffer 20 is larger than --chunk-size 10"),
+        (["--workers", "2", "--scheduler", "tcp://127.0.0.1:9"], "Error: give --workers (a cluster on this machine) or --scheduler"),
+        (["--scheduler", "tcp://127.0.0.1:9"], "Error: --scheduler tcp://127.0.0.1:9: no Dask scheduler answered within 1 s"),
+        (["--chunk-size", "50", "--reconstruct"], "Error: --reconstruct does not run on a chunked cloud"),
+        (["--chunk-size", "2"], "Error: --chunk-size 2 is too small for this cloud"),
+    ],
+)
+def test_cli_errors(tmp_path, cloud_file, tiny_path, monkeypatch, args, message):
+    pytest.importorskip("dask.distributed")
+    monkeypatch.setattr(defaults, "CHUNK_SCHEDULER_TIMEOUT_S", 1.0)
+    out = tmp_path / "o.ply"
+    res = invoke(cloud_file, "-m", tiny_path, "-o", out, *args)
+    assert res.exit_code == 2, res.output
+    assert message in " ".join(res.stderr.split()) and len(res.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_cli_failed_chunks_exit_1_and_resume(tmp_path, cloud_file, tiny_path, monkeypatch):
+    out = tmp_path / "o.ply"
+    monkeypatch.setattr(chunks, "run_chunk", _fail_on(1, []))
+    res = invoke(cloud_file, "-m", tiny_path, "--chunk-size", 50, "--buffer", 20, "-o", out)
+    assert res.exit_code == 1 and "Failed: chunk 1 failed (Interrupt: simulated crash)" in res.stderr
+    assert not out.exists() and chunks.work_dir_for(out).is_dir()
+    os.utime(cloud_file, ns=(1, 1))
+    res = invoke(cloud_file, "-m", tiny_path, "--chunk-size", 50, "--buffer", 20, "-o", out)
+    assert res.exit_code == 2 and "changed since the run in" in res.stderr
+
+
+def test_without_dask_chunks_run_in_process_and_workers_ask_for_it(tmp_path, reference_run, tiny_path, monkeypatch):
+    src, data, _ = reference_run
+    for name in ("dask", "dask.distributed", "distributed"):
+        monkeypatch.setitem(sys.modules, name, None)  # import dask.distributed now raises ImportError
+    assert run(src, tmp_path / "a.ply", tiny_path).output.read_bytes() == data
+    with pytest.raises(InputError, match=r"--workers and --scheduler need Dask: pip install 'puup\[dask\]'"):
+        run(src, tmp_path / "b.ply", tiny_path, workers=2)
+    assert not chunks.work_dir_for(tmp_path / "b.ply").exists()

@@ -148,15 +148,15 @@ def upsample(
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
     chunk_size: Optional[float] = typer.Option(
         None, "--chunk-size", help="Upsample in chunks of this edge, in the cloud's units (metres for a georeferenced scan), "
-        "each with a halo of --buffer [default: chunked only above puup.defaults.CHUNK_POINT_BUDGET points].",
+        "each with a halo of --buffer \\[default: chunked only above puup.defaults.CHUNK_POINT_BUDGET points].",
         rich_help_panel=CHUNK_PANEL, show_default=False,
     ),
     buffer: Optional[float] = typer.Option(
-        None, "--buffer", help="Halo width around each chunk, in the cloud's units [default: one patch radius at the cloud's density].",
+        None, "--buffer", help="Halo width around each chunk, in the cloud's units \\[default: one patch radius at the cloud's density].",
         rich_help_panel=CHUNK_PANEL, show_default=False,
     ),
     workers: Optional[int] = typer.Option(
-        None, "--workers", min=1, help="Run the chunks on a Dask LocalCluster of this many processes (pip install 'puup[dask]').",
+        None, "--workers", min=1, help="Run the chunks on a Dask LocalCluster of this many processes (pip install 'puup\\[dask]').",
         rich_help_panel=CHUNK_PANEL, show_default=False,
     ),
     scheduler: Optional[str] = typer.Option(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -36,10 +36,11 @@ def check_output_target(path: Path, suffixes: Iterable[str], *, force: bool, exi
         raise InputError(f"output folder {path.parent} does not exist; create it first")
 
 
-def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
-    """Run ``write`` on a temporary file beside ``path``, then rename it over ``path``.
+@contextlib.contextmanager
+def atomic_output(path: Path) -> Iterator[BinaryIO]:
+    """A binary file on a temporary name beside ``path``, renamed over ``path`` when the
+    ``with`` block ends without an exception, removed when it raises.
 
-    On any exception the temporary file is removed and the exception re-raised.
     Raises InputError when the folder does not let a file be created.
     """
     try:
@@ -48,7 +49,7 @@ def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
         raise InputError(f"cannot write to folder {path.parent} (permission denied); choose another output") from exc
     try:
         with os.fdopen(fd, "wb") as file:
-            write(file)
+            yield file
         # mkstemp creates the file 0600; give it the permissions a plain open() would.
         os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
@@ -56,3 +57,10 @@ def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    """Run ``write`` on a temporary file beside ``path``, then rename it over ``path``
+    (`atomic_output`); on any exception no file is left and the exception re-raised."""
+    with atomic_output(path) as file:
+        write(file)

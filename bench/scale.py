@@ -108,7 +108,7 @@ def quality(scan: Path, chunk_size: float, model: Path | None) -> None:
     from puup.io import read_points, write_points
     from puup.metrics import chamfer_distance
     from puup.model import Model, default_model_path
-    from puup.upsample import upsample_points
+    from puup.pipeline import upsample_points
 
     full = read_points(scan)
     keep = np.sort(np.random.default_rng(0).choice(len(full.points), len(full.points) // 4, replace=False))

@@ -246,7 +246,7 @@ def test_chunked_quality_and_seam_match_the_whole_cloud(tmp_path):
     """
     from puup.metrics import chamfer_distance
     from puup.model import Model
-    from puup.upsample import upsample_points
+    from puup.pipeline import upsample_points
 
     points = terrain(3000, 0, width=150, depth=50)
     reference = terrain(48_000, 1, width=150, depth=50)

@@ -194,7 +194,7 @@ class Upsampler:
         seed: int = defaults.SEED,
         refine: bool = True,
         spread: int = defaults.SPREAD_ITERS,
-        denoise: str | int = "off",
+        denoise: str | int = "auto",
         carry_attributes: bool = True,
         on_pass: Callable[[int, int, int], None] | None = None,
         on_batch: Callable[[int, int], None] | None = None,

@@ -162,7 +162,7 @@ def upsample(
         rich_help_panel=MODEL_PANEL,
     ),
     denoise: str = typer.Option(
-        "off", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, move "
+        "auto", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, move "
         "it onto wider fits before the network sees it; off; or a neighbour count K to always denoise with K.",
         rich_help_panel=MODEL_PANEL,
     ),

@@ -178,7 +178,7 @@ def upsample_points(
     batch_size: int = defaults.BATCH_SIZE,
     refine: bool = True,
     spread: int = defaults.SPREAD_ITERS,
-    denoise: str | int = "off",
+    denoise: str | int = "auto",
     on_pass: Callable[[int, int, int], None] | None = None,
     on_batch: Callable[[int, int], None] | None = None,
 ) -> UpsampleResult:

@@ -261,3 +261,13 @@ def test_precision_mismatch_with_model_exits_2(cloud, tiny_model):
     res = runner.invoke(app, ["upsample", str(cloud), "--precision", "half"])
     assert res.exit_code == 2 and "--precision must be one of fp32, int8, got 'half'" in res.stderr
     assert not cloud.with_name("scan_x4.xyz").exists()
+
+
+def test_denoise_flag_values(cloud, tmp_path):
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "a.xyz"), "--denoise", "maybe"])
+    assert res.exit_code == 2 and res.stderr.strip() == "Error: --denoise must be auto, off or a neighbour count, got 'maybe'"
+    assert not (tmp_path / "a.xyz").exists()
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "b.xyz"), "--denoise", "3"])
+    assert res.exit_code == 2 and "--denoise must be auto, off or a neighbour count in [6, 599], got 3" in res.stderr
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "c.xyz"), "--json", "--denoise", "off"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["denoise_k"] == 0 and json.loads(res.stdout)["noise_ratio"] is None

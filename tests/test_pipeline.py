@@ -137,3 +137,29 @@ def test_clouds_with_duplicate_points_keep_every_candidate(tiny_model):
             res = upsample_points(cloud, Model(path), refine=False)
             assert res.points.shape == (4 * len(cloud), 3) and np.isfinite(res.points).all()
             assert np.abs(res.points).max() < 3  # outputs stay near the unit sphere, no garbage rows
+
+
+def test_auto_denoise_leaves_clean_input_alone_and_denoises_noisy_input():
+    from puup.model import Model
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(1500, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    net = Model(threads=1)
+    clean_auto, clean_off = upsample_points(p, net), upsample_points(p, net, denoise="off")
+    assert clean_auto.denoise_k == 0 and clean_off.noise is None
+    assert np.array_equal(clean_auto.points, clean_off.points)
+    noisy = p + np.random.default_rng(1).normal(0, 0.03, p.shape)
+    auto, off = upsample_points(noisy, net), upsample_points(noisy, net, denoise="off")
+    assert auto.denoise_k > 0 and auto.noise.ratio > 0.04
+    err = lambda r: np.abs(np.linalg.norm(r.points, axis=1) - 1).mean()  # noqa: E731
+    assert err(auto) < 0.8 * err(off)
+    assert np.array_equal(upsample_points(noisy, net, denoise=auto.denoise_k).points, auto.points)
+
+
+@pytest.mark.parametrize("bad", ["on", 3, True, 10**6])
+def test_denoise_option_is_checked(tiny_model, bad):
+    from puup.model import Model
+
+    with pytest.raises(InputError, match=r"^denoise must be auto, off or a neighbour count in \[6, 99\]"):
+        upsample_points(np.random.default_rng(0).normal(size=(100, 3)), Model(tiny_model[1]), denoise=bad)

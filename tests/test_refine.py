@@ -197,3 +197,61 @@ def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
     _, vecs = np.linalg.eigh(cov[:500])
     assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
     assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+def noisy_sphere(n, sigma, seed=0):
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p + np.random.default_rng(seed + 1).normal(0, sigma, p.shape) if sigma else p
+
+
+def test_estimate_noise_matches_its_naive_reference_and_the_true_sigma():
+    from puup.refine import estimate_noise, estimate_noise_naive
+
+    pts = noisy_sphere(400, 0.02)
+    fast, slow = estimate_noise(pts), estimate_noise_naive(pts)
+    assert fast.ratio == pytest.approx(slow.ratio, rel=1e-4) and fast.spacing == slow.spacing  # ridge vs lstsq
+    assert 0.015 < fast.sigma < 0.025  # the Gaussian sigma it was given: 0.02
+    clean = estimate_noise(noisy_sphere(400, 0))
+    assert clean.ratio < 0.005 < 0.04 < fast.ratio * 2
+
+
+def test_estimate_noise_samples_large_clouds_with_its_seed():
+    from puup.refine import estimate_noise
+
+    pts = noisy_sphere(3000, 0.01)
+    a, b = estimate_noise(pts, sample=500, seed=1), estimate_noise(pts, sample=500, seed=1)
+    assert a == b and estimate_noise(pts, sample=500, seed=2) != a
+    with pytest.raises(ValueError, match=r"^k must be an int in \[6, 2999\]"):
+        estimate_noise(pts, k=5)
+    with pytest.raises(ValueError, match=r"^sample must be an int >= 1, got 0$"):
+        estimate_noise(pts, sample=0)
+
+
+def test_denoise_points_brings_a_noisy_sphere_closer_and_bounds_each_move():
+    from puup.refine import denoise_points, estimate_noise
+
+    pts = noisy_sphere(2000, 0.02)
+    noise = estimate_noise(pts)
+    out = denoise_points(pts, k=30, sigma=noise.sigma)
+    before = np.abs(np.linalg.norm(pts, axis=1) - 1).mean()
+    after = np.abs(np.linalg.norm(out, axis=1) - 1).mean()
+    assert out.shape == pts.shape and after < 0.6 * before
+    assert np.linalg.norm(out - pts, axis=1).max() <= 3.0 * noise.sigma + 1e-12
+    assert np.array_equal(denoise_points(pts, k=30, sigma=noise.sigma, chunk=333, workers=2), out)
+    assert np.array_equal(denoise_points(pts, k=30, sigma=0.0), pts)  # no noise, no move
+    with pytest.raises(ValueError, match=r"^sigma, move_sigmas and residual_sigmas must be >= 0"):
+        denoise_points(pts, k=30, sigma=-1.0)
+
+
+def test_denoise_neighbours_grows_with_the_noise():
+    from puup import defaults
+    from puup.refine import NoiseEstimate, denoise_neighbours
+
+    assert denoise_neighbours(NoiseEstimate(defaults.NOISE_THRESHOLD, 1.0, 1.0)) == 0
+    assert denoise_neighbours(NoiseEstimate(0.06, 1.0, 1.0)) == 18
+    assert denoise_neighbours(NoiseEstimate(0.11, 1.0, 1.0)) == 33
+    assert denoise_neighbours(NoiseEstimate(1.0, 1.0, 1.0)) == defaults.DENOISE_MAX_NEIGHBOURS

@@ -20,6 +20,7 @@ import torch
 
 from puup.defaults import METADATA_FORMAT_VERSION
 from training.checkpoint import load_checkpoint
+from puup.io import publish_file  # noqa: F401 - export.quantize takes it from here too
 from training.config import NetworkConfig
 from training.network import PUNet
 
@@ -170,15 +171,6 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
         data = Path(tmp + ".data")
         if data.exists():
             data.unlink()
-
-
-def publish_file(tmp: str | Path, path: str | Path) -> None:
-    """Rename the finished temporary file ``tmp`` over ``path``, with the mode ``open()``
-    would have given it (mkstemp makes 0600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    os.replace(tmp, path)
 
 
 def load_checkpoint_model(checkpoint: str | Path) -> tuple[PUNet, dict]:

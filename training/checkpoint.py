@@ -26,13 +26,10 @@ _GIVE = "give a runs/NAME/*.pt file written by puup train"
 
 def save_checkpoint(path: str | Path, checkpoint: dict) -> None:
     """Write ``checkpoint`` to ``path`` through a temporary file beside it (never half a file)."""
-    path = Path(path)
-    tmp = path.with_suffix(".tmp")
-    try:
+    from puup.io import atomic_path
+
+    with atomic_path(path) as tmp:
         torch.save(checkpoint, tmp)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def load_checkpoint(path: str | Path, *, device: str = "cpu") -> dict:

@@ -40,7 +40,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import NamedTuple
@@ -409,9 +408,10 @@ def _load_cache(path: Path) -> PatchSet:
 
 def _save_cache(path: Path, result: PatchSet, settings: PatchConfig) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    # Written next to the target, then renamed, so a reader never sees half a file.
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    try:
+    from puup.io import atomic_path
+
+    # Written next to the target, then renamed, so a reader never sees half a file (.npz: savez adds none then).
+    with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez(
             tmp,
             patches=result.patches,
@@ -422,10 +422,6 @@ def _save_cache(path: Path, result: PatchSet, settings: PatchConfig) -> None:
             skipped_reasons=np.array([s.reason for s in result.skipped], dtype=str),
             settings=np.array(settings.to_json()),
         )
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def build_patches(

@@ -23,7 +23,7 @@ import numpy as np
 
 from puup.errors import InputError
 from puup.io import las, pcd, ply, text
-from puup.io._atomic import atomic_output, check_output_target, write_atomically
+from puup.io._atomic import atomic_output, atomic_path, check_output_target, publish_file, write_atomically
 from puup.io._columns import ATTRIBUTE_DTYPES, PointCloud, validate_points
 from puup.io.las import LAS_COARSEST_SCALE, LAS_DEFAULT_VERSION, LAS_FINEST_SCALE
 from puup.io.mesh import (
@@ -37,8 +37,8 @@ __all__ = [
     "ATTRIBUTE_DTYPES", "LAS_COARSEST_SCALE", "LAS_DEFAULT_VERSION", "LAS_FINEST_SCALE", "MESH_FORMATS",
     "MESH_OUTPUT_SUFFIXES", "MESH_SUFFIXES", "PCD_FLOAT32_TOLERANCE", "POINT_FORMATS", "POINT_SUFFIXES",
     "TEXT_COMMENTS", "TEXT_NORMAL_TOLERANCE", "TEXT_WRITE_CHUNK", "Mesh", "MeshFormat", "PointCloud",
-    "PointFormat", "atomic_output", "check_mesh_output", "check_point_input", "count_mesh_faces", "mesh_output_format",
-    "pcd_coordinate_type", "point_format", "read_mesh", "read_points", "write_mesh", "write_points",
+    "PointFormat", "atomic_output", "atomic_path", "check_mesh_output", "check_point_input", "count_mesh_faces", "mesh_output_format",
+    "pcd_coordinate_type", "point_format", "publish_file", "read_mesh", "read_points", "write_mesh", "write_points",
 ]  # fmt: skip
 
 

@@ -7,6 +7,7 @@ points back keeps them (``pip install 'puup[las]'``).
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
@@ -36,6 +37,18 @@ _LAS_SKIPPED_RECORDS = (
 # Global-encoding bits that describe waveform data, which puup does not write.
 _LAS_WAVEFORM_ENCODING = 0b0110
 _LAS_VERSIONS = ("1.1", "1.2", "1.3", "1.4")
+# Points laspy decodes at a time when reading (34 MB of records at most).
+LAS_READ_CHUNK = 1_000_000
+# The public header up to the legacy point count: version major, minor (byte 24), header
+# size (94), offset to point data, number of VLRs, point format id, record length and
+# legacy point count (107); LAS 1.4 adds the EVLR start, EVLR count and 64-bit count at 235.
+_LAS_HEADER = struct.Struct("<24xBB68xHIIBHI")
+# Header bytes each LAS version needs (laspy's LAS_HEADERS_SIZE; 1.0 is laid out as 1.1).
+_LAS_HEADER_SIZES = {"1.0": 227, "1.1": 227, "1.2": 227, "1.3": 235, "1.4": 375}
+# A VLR header: reserved, user id, record id, uint16 length (at byte 20), description.
+_VLR_HEADER_SIZE = 54
+# An EVLR header: the same with a uint64 length.
+_EVLR_HEADER_SIZE = 60
 _INT32 = np.iinfo(np.int32)
 
 
@@ -58,32 +71,43 @@ def read_las(path: Path) -> PointCloud:
     if not head.strip() and len(head) < 4096:
         raise InputError(f"point file {path} is empty; give a file with points")
     laspy = _import_laspy("reading", path)
+    _check_las_sizes(path)
+    # lazrs's parallel decompressor reserves a buffer for the chunk size a LAZ file
+    # declares and aborts the process when that fails; the sequential one does not.
+    backend = laspy.LazBackend.Lazrs if laspy.LazBackend.Lazrs in laspy.LazBackend.detect_available() else None
     try:
-        with laspy.open(path) as reader:
+        with laspy.open(path, laz_backend=backend) as reader:
             header = reader.header
             n_declared = header.point_count
             if n_declared == 0:
                 raise InputError(f"point file {path} has no points; give a file with points")
-            if not header.are_points_compressed:
-                size = header.point_format.size
-                _check_las_length(path, n_declared, (path.stat().st_size - header.offset_to_point_data) // size)
-            las = reader.read()
+            names = set(header.point_format.dimension_names)
+            color_names = ("red", "green", "blue") if {"red", "green", "blue"} <= names else ()
+            # In chunks, so that memory follows the points decoded, not the count declared
+            # (a LAZ header's count cannot be checked against its compressed bytes).
+            parts: dict[str, list[np.ndarray]] = {key: [] for key in ("x", "y", "z", "intensity", *color_names)}
+            n_read = 0
+            for chunk in reader.chunk_iterator(LAS_READ_CHUNK):
+                n_read += len(chunk)
+                # chunk.x, .y, .z: the int32 records times the header's scale plus its offset, float64.
+                for key, values in parts.items():
+                    values.append(np.asarray(getattr(chunk, key)))
     except InputError:
         raise
-    # lazrs.LazrsError (a RuntimeError) reports corrupt or truncated LAZ data.
-    except (laspy.LaspyException, ValueError, EOFError, OSError, RuntimeError) as exc:
+    # lazrs.LazrsError (a RuntimeError) reports corrupt or truncated LAZ data; struct.error
+    # and UnicodeDecodeError (a ValueError) come from records laspy cannot decode.
+    except (laspy.LaspyException, ValueError, EOFError, OSError, RuntimeError, struct.error) as exc:
         raise InputError(
             f"LAS file {path} could not be read ({exc}); check it is a LAS/LAZ file or re-export it"
         ) from None
-    _check_las_length(path, n_declared, len(las.points))
-    names = set(las.point_format.dimension_names)
-    # las.x, las.y, las.z: the int32 records times the header's scale plus its offset, float64.
-    columns: Columns = {axis: (np.asarray(getattr(las, axis), dtype=np.float64), np.dtype("f8")) for axis in "xyz"}
-    columns["intensity"] = (np.asarray(las.intensity), np.dtype(np.uint16))
+    _check_las_length(path, n_declared, n_read)
+    joined = {key: np.concatenate(values) for key, values in parts.items()}
+    columns: Columns = {axis: (np.asarray(joined[axis], dtype=np.float64), np.dtype("f8")) for axis in "xyz"}
+    columns["intensity"] = (joined["intensity"], np.dtype(np.uint16))
     color_depth = 16
-    if {"red", "green", "blue"} <= names:
-        colors, color_depth = _las_colors_to_uint8(np.stack([las.red, las.green, las.blue], axis=1))
-        for i, name in enumerate(("red", "green", "blue")):
+    if color_names:
+        colors, color_depth = _las_colors_to_uint8(np.stack([joined[name] for name in color_names], axis=1))
+        for i, name in enumerate(color_names):
             columns[name] = (colors[:, i], np.dtype(np.uint8))
     source = {
         "las_scale": [float(v) for v in header.scales],
@@ -96,6 +120,91 @@ def read_las(path: Path) -> PointCloud:
         "las_evlrs": _las_records(header.evlrs),
     }
     return finish_cloud(path, "las", columns, source)
+
+
+def _las_format_error(path: Path, detail: str) -> InputError:
+    return InputError(f"LAS file {path} is corrupt ({detail}); check it is a LAS/LAZ file or re-export it")
+
+
+def _check_las_sizes(path: Path) -> None:
+    """Check the sizes a LAS header declares against the bytes of the file, before laspy
+    reads anything: the header size, the VLRs (count and lengths, which must end before the
+    point data), the point records of an uncompressed file and the EVLRs of LAS 1.4.
+    laspy would otherwise read millions of empty records past the end, or allocate the
+    declared point count. Files that do not start like a LAS file are left to laspy's message."""
+    size = path.stat().st_size
+    with open(path, "rb") as file:
+        head = file.read(max(_LAS_HEADER_SIZES.values()))
+        if len(head) < min(_LAS_HEADER_SIZES.values()) or not head.startswith(b"LASF"):
+            return
+        major, minor, header_size, point_offset, n_vlrs, format_id, record_length, n_legacy = _LAS_HEADER.unpack_from(head)
+        version = f"{major}.{minor}"
+        if version not in _LAS_HEADER_SIZES:
+            raise _las_format_error(path, f"version {major}.{minor}; puup reads LAS {', '.join(_LAS_HEADER_SIZES)}")
+        least = _LAS_HEADER_SIZES[version]
+        if not least <= header_size <= point_offset <= size:
+            raise _las_format_error(
+                path, f"header of {header_size:,} bytes and point data at byte {point_offset:,} in a file of "
+                f"{size:,} bytes; LAS {version} needs a header of at least {least} bytes"
+            )
+        file.seek(0)
+        before_points = file.read(point_offset)
+        if n_vlrs * _VLR_HEADER_SIZE > point_offset - header_size:
+            raise _las_format_error(
+                path, f"{n_vlrs:,} VLRs declared, but the {point_offset - header_size:,} bytes before its point "
+                f"data hold at most {(point_offset - header_size) // _VLR_HEADER_SIZE:,}"
+            )
+        at = header_size
+        for i in range(n_vlrs):
+            at += _VLR_HEADER_SIZE + int.from_bytes(before_points[at + 20 : at + 22], "little")
+            if at > point_offset:
+                raise _las_format_error(path, f"VLR {i + 1} of {n_vlrs:,} runs past the point data at byte {point_offset:,}")
+        n_points, n_evlrs, evlr_start = n_legacy, 0, 0
+        if minor >= 4:
+            evlr_start, n_evlrs, n_points = struct.unpack_from("<QIQ", head, 235)
+        if format_id & 0x3F > 10:
+            raise _las_format_error(path, f"point format {format_id & 0x3F}; LAS has formats 0-10")
+        compressed = bool(format_id & 0xC0)
+        if compressed:
+            _check_laz_chunk_table(path, file, point_offset, size)
+        elif record_length and n_points * record_length > size - point_offset:
+            raise InputError(
+                f"LAS file {path} is truncated: its header declares {n_points:,} points but only "
+                f"{(size - point_offset) // record_length:,} follow; re-export the file"
+            )
+        if n_evlrs:
+            if evlr_start > size or n_evlrs * _EVLR_HEADER_SIZE > size - evlr_start:
+                raise _las_format_error(
+                    path, f"{n_evlrs:,} EVLRs declared at byte {evlr_start:,}, but the file of {size:,} bytes "
+                    f"holds at most {max(size - evlr_start, 0) // _EVLR_HEADER_SIZE:,} there"
+                )
+            at = evlr_start
+            for i in range(n_evlrs):
+                file.seek(at + 20)
+                length = int.from_bytes(file.read(8), "little")
+                at += _EVLR_HEADER_SIZE + length
+                if at > size:
+                    raise _las_format_error(path, f"EVLR {i + 1} of {n_evlrs:,} runs past the end of the file")
+
+
+def _check_laz_chunk_table(path: Path, file: BinaryIO, point_offset: int, size: int) -> None:
+    """The chunk count of a LAZ file's chunk table against the file's size: lazrs reserves
+    room for the count it reads before reading a chunk (and aborts the process when that
+    fails). The table's offset is the int64 at the start of the point data (-1: in the
+    last 8 bytes); the count is the uint32 after the table's version."""
+    file.seek(point_offset)
+    table = int.from_bytes(file.read(8), "little", signed=True)
+    if table == -1 and size >= 8:
+        file.seek(size - 8)
+        table = int.from_bytes(file.read(8), "little", signed=True)
+    if not point_offset + 8 <= table <= size - 8:
+        return  # lazrs reports a chunk table it cannot find
+    file.seek(table + 4)
+    n_chunks = int.from_bytes(file.read(4), "little")
+    if n_chunks > size - point_offset:
+        raise _las_format_error(
+            path, f"LAZ chunk table of {n_chunks:,} chunks in {size - point_offset:,} bytes of point data"
+        )
 
 
 def _check_las_length(path: Path, n_declared: int, n_present: int) -> None:

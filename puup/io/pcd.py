@@ -24,6 +24,11 @@ from puup.io.text import parse_text_table
 # F 4); georeferenced clouds, where float32 would cost millimetres, get F 8.
 PCD_FLOAT32_TOLERANCE = 1e-6
 
+# Most bytes one byte of an LZF stream can decode to: a 3-byte back reference copies at
+# most 264 bytes (literal runs never expand), so a declared raw size above 88 x the
+# compressed size is a lie, refused before the output buffer is allocated.
+LZF_MAX_EXPANSION = 88
+
 _PCD_TYPES = {
     ("F", 4): "f4", ("F", 8): "f8",
     ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8",
@@ -141,10 +146,12 @@ def _pcd_columns(path: Path, data: bytes) -> Columns:
             if key in PACKED_COLOR_NAMES and field.count == 1 and field.dtype.itemsize == 4:
                 values[key] = _ascii_packed_rgb(values[key])
     elif header.data == "binary":
-        record = np.dtype([(k, f.dtype, (f.count,)) if f.count > 1 else (k, f.dtype) for k, f in zip(keys, fields)])
-        need = n * record.itemsize
+        # The sizes the header declares are checked against the bytes there are before
+        # numpy is asked for a record type or an array of that size.
+        need = n * sum(f.dtype.itemsize * f.count for f in fields)
         if len(data) - header.body_offset < need:
             raise _pcd_truncated(path, n, need, len(data) - header.body_offset)
+        record = np.dtype([(k, f.dtype, (f.count,)) if f.count > 1 else (k, f.dtype) for k, f in zip(keys, fields)])
         table = np.frombuffer(data, dtype=record, count=n, offset=header.body_offset)
         values = {k: table[k] for k in keys}
     else:
@@ -162,6 +169,11 @@ def _pcd_columns(path: Path, data: bytes) -> Columns:
             raise InputError(
                 f"PCD file {path} is corrupt: its compressed data holds {raw_size:,} bytes but {n:,} points "
                 f"of these fields need {need:,}; re-export the file"
+            )
+        if raw_size > LZF_MAX_EXPANSION * compressed_size:
+            raise InputError(
+                f"PCD file {path} is corrupt: it declares {raw_size:,} bytes of points but its {compressed_size:,} "
+                f"compressed bytes decode to at most {LZF_MAX_EXPANSION * compressed_size:,}; re-export the file"
             )
         try:
             raw = decompress_lzf(data[start + 8 : start + 8 + compressed_size], raw_size)

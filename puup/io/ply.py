@@ -15,7 +15,7 @@ import numpy as np
 
 from puup.errors import InputError
 from puup.io._columns import Columns, PointCloud, binary_table_writer, finish_cloud, read_point_bytes
-from puup.io.text import parse_text_table
+from puup.io.text import count_lines, parse_text_table
 
 # Bytes of a PLY file read to count its faces (headers are a few hundred bytes).
 PLY_HEADER_LIMIT = 1 << 16
@@ -122,6 +122,12 @@ def _ply_columns(path: Path, data: bytes) -> Columns:
     vertex = header.elements[index] if index is not None else None
     if vertex is None or not {"x", "y", "z"} <= {p.name.lower() for p in vertex.properties}:
         raise InputError(f"PLY file {path} has no vertex element with x, y, z properties; give a point file")
+    lists = [p.name for p in vertex.properties if p.name.lower() in ("x", "y", "z") and p.count_dtype is not None]
+    if lists:
+        raise InputError(
+            f"PLY file {path}: vertex property {lists[0]!r} is a list; x, y and z must be scalar properties "
+            "(property float x); re-export the file"
+        )
     before = header.elements[:index]
     if header.byte_order == "":
         return _read_ply_ascii(path, data, header, before, vertex)
@@ -134,6 +140,15 @@ def _read_ply_ascii(
     text = data[header.body_offset :].decode("ascii", errors="replace")
     skip = sum(e.count for e in before)  # one line per item in ascii PLY
     first_line = header.n_lines + skip + 1
+    # Each item is one line, so no count can exceed the lines there are: checked before
+    # any parser allocates rows for what the header declares.
+    n_lines = count_lines(text)
+    if skip + vertex.count > n_lines:
+        earlier = f" after {skip:,} items of other elements" if skip else ""
+        raise InputError(
+            f"PLY file {path} is truncated: its header declares {vertex.count:,} vertices{earlier} but only "
+            f"{n_lines:,} lines follow; re-export the file"
+        )
     if vertex.count == 0:
         values = [np.empty(0) for _ in vertex.properties]
     elif any(p.count_dtype is not None for p in vertex.properties):
@@ -202,8 +217,8 @@ def _read_ply_binary(
     return {p.name: (table[p.name], p.dtype) for p in vertex.properties}
 
 
-def _ply_truncated(path: Path, element: _PlyElement, need: int | None, have: int) -> InputError:
-    wanted = f" ({need:,} bytes)" if need is not None else ""
+def _ply_truncated(path: Path, element: _PlyElement, need: int | None, have: int, *, at_least: bool = False) -> InputError:
+    wanted = f" ({'at least ' if at_least else ''}{need:,} bytes)" if need is not None else ""
     return InputError(
         f"PLY file {path} is truncated: its header declares {element.count:,} {element.name} items{wanted} "
         f"but only {have:,} bytes follow; re-export the file"
@@ -229,6 +244,11 @@ def _walk_ply_binary_element(
     byte offset just past the element.
     """
     start = offset
+    # Every row holds at least its scalars and list lengths: a count the bytes cannot hold
+    # is refused before walking (or allocating) anything.
+    least = element.count * sum((p.count_dtype or p.dtype).itemsize for p in element.properties)
+    if least > len(data) - start:
+        raise _ply_truncated(path, element, least, len(data) - start, at_least=True)
     codes = [struct.Struct(order + (p.count_dtype or p.dtype).char) for p in element.properties]
     item_sizes = [p.dtype.itemsize for p in element.properties]
     columns: list[list[float] | None] = [None if p.count_dtype else [] for p in element.properties]

@@ -73,7 +73,9 @@ def _find_pts_count(text: str) -> tuple[int, int | None]:
         stripped = line.strip()
         if not stripped or stripped.startswith(TEXT_COMMENTS):
             continue
-        if stripped.isdigit():
+        # ASCII digits only (str.isdigit takes '²', which int() refuses), and no more than
+        # any count can have: a longer run of digits is a number for the table parser.
+        if stripped.isascii() and stripped.isdigit() and len(stripped) <= 18:
             return number, int(stripped)
         return 0, None
     return 0, None
@@ -115,6 +117,11 @@ def text_writer(
     return write
 
 
+def count_lines(text: str) -> int:
+    """Lines of ``text`` as np.loadtxt splits them (on newlines; a last line without one counts)."""
+    return text.count("\n") + (bool(text) and not text.endswith("\n"))
+
+
 def parse_text_table(
     path: Path,
     text: str,
@@ -128,7 +135,10 @@ def parse_text_table(
 
     text: the lines after the first ``line_offset`` lines of the file (for line numbers).
     On a bad row, re-scan line by line to raise an InputError naming the line number.
+    ``max_rows`` is capped at the lines there are (np.loadtxt allocates it up front).
     """
+    if max_rows is not None:
+        max_rows = min(max_rows, count_lines(text))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data": caller checks

@@ -241,7 +241,7 @@ def info(
     from puup.model import Model
 
     with handle_errors(verbose):
-        net = Model(model)
+        net = Model(model, probe=False)  # the metadata alone: a model with broken outputs can be inspected
         meta = net.info.metadata
         if as_json:
             print_json({"path": str(net.path), **meta})
@@ -264,12 +264,19 @@ def info(
             ("commit", training.get("commit", "?")),
         ]
         if "val_cd" in scores:
-            rows.append(("validation", f"CD {scores['val_cd'] * 1e3:.3f}e-3, P2S {scores.get('val_p2s', float('nan')) * 1e3:.3f}e-3"))
+            rows.append(("validation", f"CD {_in_1e3(scores['val_cd'])}, P2S {_in_1e3(scores.get('val_p2s'))}"))
         table = Table(title=escape(str(net.path)), show_header=False)
         for key, value in rows:
             table.add_row(escape(key), escape(str(value)))
         Console().print(table)
         say("All metadata: puup info --json")
+
+
+def _in_1e3(value) -> str:
+    """A metric for `puup info`: ``0.000333`` -> ``0.333e-3``; anything not a number as it is."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f"{value * 1e3:.3f}e-3"
+    return "?" if value is None else str(value)
 
 # ------------------------------------------------------------------ eval
 

@@ -23,6 +23,16 @@ REQUIRED_KEYS = {
 }
 
 
+# Keys a model file may carry, with the JSON type each must have when present (puup info
+# shows them; a wrong type is named instead of failing while they are displayed).
+OPTIONAL_KEYS = {
+    "architecture": str,
+    "precision": str,
+    "training": dict,
+    "metrics": dict,
+}
+
+
 @dataclass(frozen=True)
 class ModelInfo:
     """What a model file says about itself (its `metadata_props`, decoded)."""
@@ -51,6 +61,16 @@ def default_model_path(precision: str = "fp32") -> Path:
     return path if precision == "fp32" else int8_model_path(path)
 
 
+def probe_patch(patch_size: int) -> np.ndarray:
+    """The patch every model is run on once when it is loaded: ``(1, patch_size, 3) float32``
+    points spread evenly over the unit sphere (a Fibonacci lattice), the same every time."""
+    i = np.arange(patch_size, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * i / patch_size
+    r = np.sqrt(1.0 - z * z)
+    angle = np.pi * (3.0 - np.sqrt(5.0)) * i
+    return np.stack([r * np.cos(angle), r * np.sin(angle), z], axis=1)[None].astype(np.float32)
+
+
 def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
     """Decode and validate metadata_props; InputError names the first bad key."""
     meta = {}
@@ -63,6 +83,9 @@ def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
         if key not in meta:
             raise InputError(f"model {path}: metadata key {key!r} is missing; export it with `python -m export`")
         if not isinstance(meta[key], kind) or isinstance(meta[key], bool):
+            raise InputError(f"model {path}: metadata key {key!r} should be {kind.__name__}, got {meta[key]!r}")
+    for key, kind in OPTIONAL_KEYS.items():
+        if key in meta and not isinstance(meta[key], kind):
             raise InputError(f"model {path}: metadata key {key!r} should be {kind.__name__}, got {meta[key]!r}")
     version = meta["puup_format_version"]
     if version != defaults.METADATA_FORMAT_VERSION:
@@ -88,10 +111,14 @@ class Model:
     """An onnxruntime session over a puup model file.
 
     `run(patches)` takes ``(B, patch_size, 3) float32`` normalised, FPS-ordered patches and
-    returns ``(B, rate * patch_size, 3) float32``.
+    returns ``(B, rate * patch_size, 3) float32``. With ``probe`` (the default) the model
+    is run once on `probe_patch` when loaded; an output of another shape or dtype, or with
+    NaN or inf, is an InputError naming the model (and `run` checks every batch the same way).
     """
 
-    def __init__(self, path: str | Path | None = None, *, threads: int | None = None, device: str = "cpu"):
+    def __init__(
+        self, path: str | Path | None = None, *, threads: int | None = None, device: str = "cpu", probe: bool = True
+    ):
         import onnxruntime as ort
 
         self.path = Path(path) if path is not None else default_model_path()
@@ -129,6 +156,44 @@ class Model:
                 f"model {self.path}: input {[i.shape for i in inputs]} does not match patch_size={self.info.patch_size}"
             )
         self.input_name = inputs[0].name
+        if probe:
+            self._probe()
+
+    def _probe(self) -> None:
+        """Run the model once on `probe_patch` and check its output against the metadata, so
+        a model that breaks its own metadata is named here, not deep in the pipeline."""
+        outputs = self.session.get_outputs()
+        rows = self.info.rate * self.info.patch_size
+        declared = outputs[0].shape if outputs else []
+        if len(declared) == 3 and isinstance(declared[1], int) and declared[1:] != [rows, 3]:
+            raise self._output_error(f"declares output {outputs[0].name!r} of shape {declared}")
+        try:
+            out = self.session.run(None, {self.input_name: probe_patch(self.patch_size)})
+        except Exception as exc:  # onnxruntime raises its own exception types
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise InputError(f"model {self.path} fails on a probe patch ({first[:160]}); re-export the model") from None
+        self._check_output(out[0], 1, "a probe patch")
+
+    def _output_error(self, what: str) -> InputError:
+        info = self.info
+        return InputError(
+            f"model {self.path} {what}, but its metadata keys 'rate' ({info.rate}) and 'patch_size' "
+            f"({info.patch_size}) promise (batch, {info.rate * info.patch_size}, 3); re-export the model"
+        )
+
+    def _check_output(self, out, batch: int, what: str) -> None:
+        """InputError unless ``out`` is (batch, rate * patch_size, 3) float32 and finite."""
+        out = np.asarray(out)
+        if out.shape != (batch, self.info.rate * self.info.patch_size, 3):
+            raise self._output_error(f"gives an output of shape {out.shape} for {what} of shape ({batch}, {self.patch_size}, 3)")
+        if out.dtype != np.float32:
+            raise InputError(f"model {self.path} gives {out.dtype} output for {what}; a puup model outputs float32")
+        bad = int(out.size - np.count_nonzero(np.isfinite(out)))
+        if bad:
+            raise InputError(
+                f"model {self.path} gives {bad:,} NaN or infinite values for {what}; the model is broken, "
+                "re-export or retrain it"
+            )
 
     @property
     def rate(self) -> int:
@@ -143,4 +208,5 @@ class Model:
         if patches.ndim != 3 or patches.shape[1:] != (self.patch_size, 3):
             raise ValueError(f"patches must have shape (B, {self.patch_size}, 3), got {patches.shape}")
         out = self.session.run(None, {self.input_name: np.ascontiguousarray(patches, dtype=np.float32)})[0]
+        self._check_output(out, len(patches), "a batch of patches")
         return out

@@ -18,6 +18,11 @@ class PuupError(RuntimeError):
     """A runtime failure: the input was acceptable but the work could not be done."""
 
 
+class WriteError(PuupError, OSError):
+    """Writing an output failed (disk full, an I/O error): a runtime failure (exit 1) that is
+    still the OSError it was; the message names the output, not its temporary file."""
+
+
 class InputError(ValueError):
     """A bad file or option value; the message names it and says what to do.
 

@@ -37,25 +37,33 @@ __all__ = [
     "ATTRIBUTE_DTYPES", "LAS_COARSEST_SCALE", "LAS_DEFAULT_VERSION", "LAS_FINEST_SCALE", "MESH_FORMATS",
     "MESH_OUTPUT_SUFFIXES", "MESH_SUFFIXES", "PCD_FLOAT32_TOLERANCE", "POINT_FORMATS", "POINT_SUFFIXES",
     "TEXT_COMMENTS", "TEXT_NORMAL_TOLERANCE", "TEXT_WRITE_CHUNK", "Mesh", "MeshFormat", "PointCloud",
-    "PointFormat", "check_mesh_output", "check_point_input", "count_mesh_faces", "mesh_output_format",
-    "pcd_coordinate_type", "point_format", "read_mesh", "read_points", "write_mesh", "write_points",
+    "PointFormat", "check_mesh_output", "check_point_file", "check_point_input", "check_point_output",
+    "count_mesh_faces", "mesh_output_format", "pcd_coordinate_type", "point_format", "read_mesh", "read_points",
+    "write_mesh", "write_points",
 ]  # fmt: skip
+
+
+def _no_output_check(path: Path, points: np.ndarray | None, source: dict | None) -> None:
+    """Formats that can write any finite points with numpy alone need no check."""
 
 
 class PointFormat(NamedTuple):
     """A point format of the registry: its ``name`` (`PointCloud.format`), ``read(path) ->
-    PointCloud`` and ``write(path, points, attributes, source)`` returning a function that
-    writes the file (arrays already checked by `write_points`)."""
+    PointCloud``, ``write(path, points, attributes, source)`` returning a function that
+    writes the file (arrays already checked by `write_points`), and ``check(path, points,
+    source)``, which raises InputError when the format cannot be written there: a missing
+    package, or (given ``points``) coordinates it cannot hold."""
 
     name: str
     read: Callable[[Path], PointCloud]
     write: Callable[[Path, np.ndarray, dict[str, np.ndarray], dict | None], Callable[[BinaryIO], None]]
+    check: Callable[[Path, np.ndarray | None, dict | None], None] = _no_output_check
 
 
 _PLY = PointFormat("ply", ply.read_ply, ply.ply_writer)
 _TEXT = PointFormat("xyz", text.read_text, text.text_writer)
 _PCD = PointFormat("pcd", pcd.read_pcd, pcd.pcd_writer)
-_LAS = PointFormat("las", las.read_las, las.las_writer)
+_LAS = PointFormat("las", las.read_las, las.las_writer, las.check_las_output)
 # File extension → point format; `.txt` and `.pts` are the same whitespace text as `.xyz`,
 # `.laz` is LAS compressed with LASzip.
 POINT_FORMATS = {".ply": _PLY, ".xyz": _TEXT, ".txt": _TEXT, ".pts": _TEXT, ".pcd": _PCD, ".las": _LAS, ".laz": _LAS}
@@ -78,7 +86,9 @@ def point_format(path: str | Path) -> str:
     return _point_format_of(Path(path)).name
 
 
-def _check_point_file(path: Path) -> None:
+def check_point_file(path: str | Path) -> None:
+    """InputError when ``path`` is a directory or does not exist (before reading it)."""
+    path = Path(path)
     if path.is_dir():
         raise InputError(f"{path} is a directory; give a point file ({', '.join(POINT_SUFFIXES)})")
     if not path.is_file():
@@ -111,7 +121,7 @@ def read_points(path: str | Path) -> PointCloud:
     when a LAS/LAZ file needs laspy or lazrs and they are not installed.
     """
     path = Path(path)
-    _check_point_file(path)
+    check_point_file(path)
     return _point_format_of(path).read(path)
 
 
@@ -154,9 +164,26 @@ def write_points(
     path = Path(path)
     points, attributes = validate_points(points, attributes)
     fmt = _point_format_of(path)
+    check_point_output(path, force=force)
+    write_atomically(path, fmt.write(path, points, attributes, source))
+    return path
+
+
+def check_point_output(
+    path: str | Path, *, force: bool = False, points: np.ndarray | None = None, source: dict | None = None
+) -> Path:
+    """Raise InputError unless `write_points` can write ``path``: a point extension, not a
+    directory, not an existing file (unless ``force``), in an existing folder that can be
+    written, with the format's packages installed (laspy, and lazrs for .laz). Given
+    ``points`` (N, 3) (and their ``source``), also that the format can hold coordinates
+    spanning as far: LAS's int32 steps, checked on the input before the work. Returns ``path``."""
+    path = Path(path)
+    if path.is_dir():  # before the extension: a folder has none, and that is not the mistake
+        raise InputError(f"output {path} is a directory; give a file name ending in {', '.join(POINT_SUFFIXES)}")
+    fmt = _point_format_of(path)
     exists = f"output {path} exists; pass force=True to overwrite"
     check_output_target(path, POINT_SUFFIXES, force=force, exists_message=exists)
-    write_atomically(path, fmt.write(path, points, attributes, source))
+    fmt.check(path, points, source)
     return path
 
 
@@ -167,7 +194,7 @@ def check_point_input(path: str | Path) -> None:
     the message says how many. Other extensions are left to `point_format`.
     """
     path = Path(path)
-    _check_point_file(path)
+    check_point_file(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
         return
     n_faces = count_mesh_faces(path)

@@ -2,19 +2,31 @@
 
 Every file puup writes (points, meshes) goes through `write_atomically`: the bytes are
 written to a temporary file in the target's folder, which is renamed over the target
-only when the write succeeded, so a failed or interrupted write leaves no partial file.
+only when the write succeeded, so a failed or interrupted write (an exception, Ctrl-C,
+SIGTERM) leaves no partial file.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import tempfile
+import threading
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import BinaryIO
 
-from puup.errors import InputError
+from puup.errors import InputError, PuupError, WriteError
+
+# Tests only: seconds write_atomically waits once the temporary file is written, before
+# renaming it, so that a test can signal the process while the write is in progress.
+HOLD_WRITE_ENV = "PUUP_TEST_HOLD_WRITE"
+
+
+class _Terminated(BaseException):
+    """SIGTERM arrived during a write (a BaseException, like KeyboardInterrupt)."""
 
 
 def current_umask() -> int:
@@ -34,25 +46,67 @@ def check_output_target(path: Path, suffixes: Iterable[str], *, force: bool, exi
         raise InputError(exists_message)
     if not path.parent.is_dir():
         raise InputError(f"output folder {path.parent} does not exist; create it first")
+    check_folder_writable(path.parent)
+
+
+def check_folder_writable(folder: Path) -> None:
+    """InputError when files cannot be created in ``folder`` (permissions, a read-only file system)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write to folder {folder} (permission denied or read-only); choose another output")
+
+
+@contextlib.contextmanager
+def _sigterm_raises():
+    """Inside the block SIGTERM raises `_Terminated`, so that the write's cleanup runs; after
+    the cleanup the signal goes to the handler there was before (by default: the process
+    ends, killed by SIGTERM). A no-op outside the main thread or when SIGTERM is ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous in (signal.SIG_IGN, None):  # ignored, or a handler installed outside Python
+        yield
+        return
+
+    def terminated(signum, frame):
+        raise _Terminated
+
+    signal.signal(signal.SIGTERM, terminated)
+    try:
+        yield
+    except _Terminated:
+        signal.signal(signal.SIGTERM, previous)
+        signal.raise_signal(signal.SIGTERM)
+        raise PuupError("terminated (SIGTERM) during the write; no file was written") from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def write_atomically(path: Path, write: Callable[[BinaryIO], None]) -> None:
     """Run ``write`` on a temporary file beside ``path``, then rename it over ``path``.
 
-    On any exception the temporary file is removed and the exception re-raised.
-    Raises InputError when the folder does not let a file be created.
+    On any exception (and on SIGINT or SIGTERM) the temporary file is removed and the
+    exception re-raised. Raises InputError when the folder does not let a file be created,
+    WriteError (an OSError) naming ``path``, not the temporary file, when writing fails.
     """
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except PermissionError as exc:
-        raise InputError(f"cannot write to folder {path.parent} (permission denied); choose another output") from exc
-    try:
-        with os.fdopen(fd, "wb") as file:
-            write(file)
-        # mkstemp creates the file 0600; give it the permissions a plain open() would.
-        os.chmod(tmp, 0o666 & ~current_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with _sigterm_raises():
+        try:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        except PermissionError as exc:
+            raise InputError(f"cannot write to folder {path.parent} (permission denied); choose another output") from exc
+        try:
+            with os.fdopen(fd, "wb") as file:
+                write(file)
+                if os.environ.get(HOLD_WRITE_ENV):
+                    file.flush()
+                    time.sleep(float(os.environ[HOLD_WRITE_ENV]))
+            # mkstemp creates the file 0600; give it the permissions a plain open() would.
+            os.chmod(tmp, 0o666 & ~current_umask())
+            os.replace(tmp, path)
+        except BaseException as exc:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            if isinstance(exc, OSError):
+                reason = exc.strerror or str(exc) or type(exc).__name__  # strerror: without the temporary name
+                raise WriteError(f"could not write {path} ({reason}); nothing was written") from exc
+            raise

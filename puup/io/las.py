@@ -326,6 +326,16 @@ def _las_quantise(path: Path, points: np.ndarray, scale: np.ndarray, offset: np.
     return steps.astype(np.int32)
 
 
+def check_las_output(path: Path, points: np.ndarray | None = None, source: dict | None = None) -> None:
+    """InputError unless a LAS/LAZ file can be written at ``path``: laspy (and lazrs for .laz)
+    installed and, given ``points`` (N, 3), every coordinate on the grid of ``source`` (or of
+    the default rule) within int32 steps; ValueError/TypeError for a bad ``source``."""
+    _import_laspy("writing", path)
+    if points is not None and len(points):
+        layout = _las_layout(path, points, False, source)
+        _las_quantise(path, points, layout.scale, layout.offset)
+
+
 def las_writer(
     path: Path, points: np.ndarray, attributes: dict[str, np.ndarray], source: dict | None = None
 ) -> Callable[[BinaryIO], None]:

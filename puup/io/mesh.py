@@ -187,6 +187,8 @@ def check_mesh_output(path: str | Path, *, force: bool = False) -> Path:
     """Raise InputError unless a mesh can be written to ``path``: known extension, not a
     directory, not an existing file (unless ``force``), in an existing folder. Returns ``path``."""
     path = Path(path)
+    if path.is_dir():  # before the extension: a folder has none, and that is not the mistake
+        raise InputError(f"output {path} is a directory; give a file name ending in {', '.join(MESH_OUTPUT_SUFFIXES)}")
     _output_format(path)
     # The CLI shows this message as it is (`puup reconstruct` has --force and -o).
     exists = f"{path} exists; pass --force to overwrite or choose another -o"

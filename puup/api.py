@@ -194,6 +194,7 @@ class Upsampler:
         carry_attributes: bool = True,
         on_pass: Callable[[int, int, int], None] | None = None,
         on_batch: Callable[[int, int], None] | None = None,
+        check_memory: bool = True,
     ) -> Upsampled:
         """Upsample a cloud (see `PointsLike`) by ``rate`` in ``iters`` passes.
 
@@ -202,7 +203,8 @@ class Upsampler:
         same seed same output bit for bit; refine/spread: the refinement after the network
         (puup.pipeline.upsample_pass); carry_attributes: give new points the colours,
         intensity and normals of their nearest input point. on_pass(i, n, n_in) and
-        on_batch(done, total) report progress.
+        on_batch(done, total) report progress. check_memory: refuse, before any work, a rate
+        whose memory estimate exceeds what the machine has (``puup.pipeline.check_memory_for``).
         """
         from puup.pipeline import carry_attributes as carry, upsample_points
 
@@ -211,7 +213,7 @@ class Upsampler:
         t0 = time.perf_counter()
         cloud = as_point_cloud(data)
         result = upsample_points(cloud.points, self.model, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread,
-                                 on_pass=on_pass, on_batch=on_batch)
+                                 on_pass=on_pass, on_batch=on_batch, check_memory=check_memory)
         attributes = carry(cloud.points, cloud.attributes, result.points) if carry_attributes else {}
         total = rate if rate is not None else result.rate
         return Upsampled(
@@ -222,24 +224,10 @@ class Upsampler:
 
     def check_output(self, input_path: str | Path, output_path: str | Path | None = None, *, rate: float | None = None,
                      iters: int | None = None, force: bool = False) -> Path:
-        """Where `upsample_file` will write, checked before any work: a known point format,
-        not an existing file without ``force``, not the input, in an existing folder."""
-        from puup.io import point_format
-
-        input_path = Path(input_path)
-        point_format(input_path)
-        default = default_output_path(input_path, self.output_rate(rate=rate, iters=iters))
-        out = Path(output_path) if output_path is not None else default
-        if out.is_dir():
-            raise InputError(f"{{output}} {out} is a folder; give a file name such as {out / default.name}", params=["output"])
-        point_format(out)
-        if out.exists() and not force:
-            raise InputError(f"{out} exists; pass {{force}} to overwrite or choose another {{output}}", params=["force", "output"])
-        if out.exists() and input_path.exists() and out.resolve() == input_path.resolve():
-            raise InputError(f"{{output}} {out} is the input file; choose another", params=["output"])
-        if not out.parent.is_dir():
-            raise InputError(f"{{output}} {out}: folder {out.parent} does not exist; create it first", params=["output"])
-        return out
+        """Where `upsample_file` will write, checked before any work (`check_upsample_output`
+        with this model's total rate)."""
+        return check_upsample_output(input_path, output_path, output_rate=self.output_rate(rate=rate, iters=iters),
+                                     force=force)
 
     def upsample_file(
         self,
@@ -257,14 +245,52 @@ class Upsampler:
         an existing file is kept unless ``force``. xyz_only: drop colours, intensity and
         normals. Everything that can be checked is checked before reading the points.
         """
-        from puup.io import read_points, write_points
+        from puup.io import check_point_output, read_points, write_points
 
         t0 = time.perf_counter()
         out = self.check_output(input_path, output_path, rate=options.get("rate"), iters=options.get("iters"), force=force)
         cloud = read_points(input_path)
+        # new points stay within the input's extent: a LAS grid that cannot hold it fails now, not after the work
+        check_point_output(out, force=force, points=cloud.points, source=cloud.source)
         result = self.upsample(cloud, carry_attributes=not xyz_only, **options)
         written = write_points(out, result.points, attributes=result.attributes, source=cloud.source, force=force)
         return UpsampledFile(written, result, time.perf_counter() - t0)
+
+
+def check_upsample_output(input_path: str | Path, output_path: str | Path | None = None, *,
+                          output_rate: float | None, force: bool = False) -> Path | None:
+    """Where upsampling ``input_path`` writes, checked before any work (and before the model
+    is read): the input exists and is a point format; the output is a point format, not a
+    folder, not an existing file without ``force``, not the input, in an existing folder
+    that can be written, with the format's packages installed (``puup.io.check_point_output``).
+
+    output_rate: the total factor, which names the default output ``INPUT_x<rate>``; None
+    when it is not known yet (the model's rate ** iters, before the model is loaded): then
+    without ``output_path`` everything but that name is checked and None is returned.
+    Returns the output path.
+    """
+    from puup.io import check_point_file, check_point_output, point_format
+
+    input_path = Path(input_path)
+    check_point_file(input_path)
+    point_format(input_path)
+    if output_path is None and output_rate is None:
+        # the default output's folder and format are the input's: all but its name is known
+        check_point_output(default_output_path(input_path, 1.0), force=True)
+        return None
+    default_name = default_output_path(input_path, output_rate).name if output_rate is not None else input_path.name
+    out = Path(output_path) if output_path is not None else default_output_path(input_path, output_rate)
+    if out.is_dir():
+        raise InputError(f"{{output}} {out} is a folder; give a file name such as {out / default_name}", params=["output"])
+    point_format(out)
+    if out.exists() and not force:
+        raise InputError(f"{out} exists; pass {{force}} to overwrite or choose another {{output}}", params=["force", "output"])
+    if out.exists() and input_path.exists() and out.resolve() == input_path.resolve():
+        raise InputError(f"{{output}} {out} is the input file; choose another", params=["output"])
+    if not out.parent.is_dir():
+        raise InputError(f"{{output}} {out}: folder {out.parent} does not exist; create it first", params=["output"])
+    check_point_output(out, force=force)
+    return out
 
 
 def upsample(data: PointsLike, *, model: str | Path | None = None, precision: str | None = None,

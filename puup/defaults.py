@@ -54,6 +54,11 @@ SPREAD_DENSITY_NEIGHBOURS = 10
 CLAMP_NEIGHBOURS = 8
 # Patches per onnxruntime call: measured best on 2 cores (see docs/benchmarks.md).
 BATCH_SIZE = 8
+# Memory an upsampling needs beyond the loaded model, per candidate point of its largest pass (rate x that
+# pass's input points): candidates, patches, the refinement's neighbour lists, the FPS merge, attributes and
+# the write. Peak RSS less the ~250 MiB of a loaded model was 169-217 B per candidate at 0.4M-4M candidates
+# (docs/benchmarks.md: 321, 581 and 930 MiB); rounded up, so the estimate errs on the side of refusing.
+UPSAMPLE_BYTES_PER_CANDIDATE = 250
 
 # --- merging ------------------------------------------------------------------------
 # fpsample's bucket FPS tree height: 7 is fastest for ~1e5-1e6 candidates here.
@@ -98,6 +103,10 @@ GEODESIC_MAX_GRAPH_EDGES = 20_000_000
 # Largest point set matched exactly for EMD (dense cost matrix: 4096^2 float64 = 128 MiB,
 # ~2.5 s); larger sets get the exact EMD of seeded random subsets of this size, labelled.
 EMD_EXACT_LIMIT = 4096
+# `puup eval` warns when the prediction's bounding-box diagonal is more than this factor larger or smaller than
+# the mesh's, or its centre more than one mesh diagonal away: P2F is in mesh units, so a prediction in other units
+# (mm against m) or another frame scores a meaningless number (a 1000x prediction printed P2F 999; issue 15).
+EVAL_SCALE_WARNING = 10.0
 # Display scales of the papers' tables: PU-Net prints deviation in 1e-2, PU-GAN/PU-GCN
 # print CD, HD and P2F in 1e-3.
 DEVIATION_DISPLAY_SCALE = 1e2
@@ -128,6 +137,12 @@ NORMAL_K = 30
 # ... and none farther than this many median nearest-neighbour spacings, so a sparse
 # point's neighbourhood does not bridge a gap to another part of the surface.
 NORMAL_RADIUS_SPACINGS = 10.0
+# A cloud whose bounding-box centre lies farther from the origin than this many bounding-box diagonals is moved
+# to the origin for normals and Poisson, and its mesh moved back: a unit sphere at 10^6 meshed with radius errors
+# of 0.72-1.26 in place (0.997-1.006 at the origin; issue 15), as orientation and Poisson lose precision there.
+# Closer in, float32 rounding (~6e-8 x the distance) stays below 1e-5 of the extent, and such clouds keep
+# exactly the mesh they had.
+RECONSTRUCT_CENTRE_DIAGONALS = 100.0
 # Fewest finite points `puup reconstruct` accepts: below this Poisson has too few
 # samples to fit an indicator function and normals have too few neighbours.
 RECONSTRUCT_MIN_POINTS = 100

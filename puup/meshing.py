@@ -464,12 +464,21 @@ def reconstruct_points(
     ``orient_k``). depth, scale, linear_fit, threads: `poisson_surface`. trim_quantile:
     `trim_low_density` (0 disables). min_piece_fraction: `remove_small_pieces`.
     on_stage(name) is called as each stage starts (for progress display).
+    A cloud far from the origin for its size (defaults.RECONSTRUCT_CENTRE_DIAGONALS:
+    georeferenced scans) is moved to the origin for normals and Poisson; the vertices come
+    back in its own coordinates.
     Raises InputError for clouds with no surface (`check_surface_points`) or bad options,
     PuupError when Poisson or trimming leaves no faces.
     """
     points = _check_points(points)
     validate_poisson_options(depth=depth, scale=scale, trim_quantile=trim_quantile, orient_k=orient_k, threads=threads)
     check_surface_points(points)
+    # Georeferenced clouds are meshed at the origin (see defaults.RECONSTRUCT_CENTRE_DIAGONALS).
+    low, high = points.min(axis=0), points.max(axis=0)
+    centre = (low + high) / 2
+    far = np.linalg.norm(centre) > defaults.RECONSTRUCT_CENTRE_DIAGONALS * np.linalg.norm(high - low)
+    if far:
+        points = points - centre
     marks: list[tuple[str, float]] = []  # (stage key, start time)
 
     def stage(name: str, key: str) -> None:
@@ -498,6 +507,8 @@ def reconstruct_points(
     stage("removing small pieces", "clean")
     vertices, faces, removed = remove_small_pieces(vertices, faces, min_fraction=min_piece_fraction)
     vertices, faces = merge_duplicate_vertices(vertices, faces)
+    if far:
+        vertices = vertices + centre
     watertight = is_watertight(faces)
     marks.append(("end", time.perf_counter()))
     seconds = {key: end - start for (key, start), (_, end) in zip(marks, marks[1:])}

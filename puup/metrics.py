@@ -805,10 +805,12 @@ class Evaluation:
     emd_note: str | None = None
     seconds: float = 0.0
     disk_counts: np.ndarray | None = field(default=None, repr=False)
+    scale_note: str | None = None
 
     def to_dict(self) -> dict:
-        """JSON-ready dict (no disk counts), with the papers' display scalings added."""
-        out = {k: v for k, v in self.__dict__.items() if k != "disk_counts"}
+        """JSON-ready dict (no disk counts; ``scale_note`` only when there is one), with the
+        papers' display scalings added."""
+        out = {k: v for k, v in self.__dict__.items() if k != "disk_counts" and (k != "scale_note" or v is not None)}
         out["nuc"] = {f"{p * 100:g}%": v for p, v in zip(self.p_values, self.nuc)}
         out.update(_display(out))
         return out
@@ -828,6 +830,26 @@ def _display(values: dict) -> dict:
         if values.get(key) is not None:
             scaled[f"{key}_in_1e-3"] = values[key] * s3
     return scaled
+
+
+def scale_mismatch(pred: np.ndarray, vertices: np.ndarray) -> str | None:
+    """Why ``pred`` (N, 3) looks like it is not in the units or frame of a mesh's ``vertices``
+    (V, 3), or None: bounding-box diagonals more than defaults.EVAL_SCALE_WARNING apart, or
+    box centres more than one mesh diagonal apart."""
+    low, high = pred.min(axis=0), pred.max(axis=0)
+    mesh_low, mesh_high = vertices.min(axis=0), vertices.max(axis=0)
+    size, mesh_size = float(np.linalg.norm(high - low)), float(np.linalg.norm(mesh_high - mesh_low))
+    if not mesh_size > 0:
+        return None
+    ratio = size / mesh_size
+    if not 1 / defaults.EVAL_SCALE_WARNING <= ratio <= defaults.EVAL_SCALE_WARNING:
+        return (f"the prediction's bounding box is {ratio:.3g}x the size of the mesh's (diagonals {size:.4g} and "
+                f"{mesh_size:.4g}); are they in the same units? P2F is in mesh units")
+    offset = float(np.linalg.norm((low + high) / 2 - (mesh_low + mesh_high) / 2))
+    if offset > mesh_size:
+        return (f"the prediction's centre is {offset / mesh_size:.3g} mesh diagonals from the mesh's; "
+                "are they in the same frame? P2F is measured to the mesh as it lies")
+    return None
 
 
 def evaluate(
@@ -853,6 +875,7 @@ def evaluate(
     t0 = time.perf_counter()
     pred = _check_points(pred, "prediction")
     v, f = _check_mesh(mesh)
+    note = scale_mismatch(pred, v)
     scale = 1.0
     if normalise_mesh:
         sphere = unit_sphere_of_mesh((v, f))
@@ -875,6 +898,7 @@ def evaluate(
         n_disks=int(n_disks),
         metric=metric,
         disk_counts=counts,
+        scale_note=note,
     )
     if gt is not None:
         gt = _check_points(gt, "ground truth")

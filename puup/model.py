@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -44,6 +45,16 @@ class ModelInfo:
     input_ordering: str
     metadata: dict
     precision: str = "fp32"
+
+
+def import_onnxruntime():
+    """onnxruntime, with its usage telemetry off (unless ORT_DISABLE_TELEMETRY is already set):
+    onnxruntime >= 1.2x starts it on import and, when HOME cannot be written, prints a
+    warning ('Failed to persist telemetry device ID') on stderr before any line of puup's."""
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+    import onnxruntime
+
+    return onnxruntime
 
 
 def int8_model_path(path: str | Path) -> Path:
@@ -119,8 +130,7 @@ class Model:
     def __init__(
         self, path: str | Path | None = None, *, threads: int | None = None, device: str = "cpu", probe: bool = True
     ):
-        import onnxruntime as ort
-
+        ort = import_onnxruntime()
         self.path = Path(path) if path is not None else default_model_path()
         if self.path.is_dir():
             raise InputError(f"{{model}} {self.path} is a folder; give an .onnx model file", params=["model"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -82,6 +83,65 @@ def plan_passes(n: int, model_rate: int, *, rate: float | None = None, iters: in
         plans.append(PassPlan(current, out))
         current = out
     return plans
+
+
+def estimate_memory(plans: list[PassPlan], model_rate: int) -> int:
+    """Bytes the passes ``plans`` need beyond the loaded model: defaults.UPSAMPLE_BYTES_PER_CANDIDATE
+    per candidate point (``model_rate`` x input points) of the largest pass."""
+    return defaults.UPSAMPLE_BYTES_PER_CANDIDATE * max(model_rate * plan.n_in for plan in plans)
+
+
+def _first_number(path: str, key: str = "") -> int | None:
+    """The first integer of a /proc or /sys file (of its ``key`` line, if given); None if absent."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError:
+        return None
+    words = next((line.split()[1:] for line in lines if line.startswith(key)), []) if key else lines[0].split()[:1]
+    return int(words[0]) if words and words[0].isdigit() else None
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still allocate, or None where that is unknown: the kernel's
+    MemAvailable (Linux), lowered to what the process's cgroup limit (v2 or v1) and its
+    address-space limit (RLIMIT_AS) leave."""
+    import resource
+
+    found = []
+    available = _first_number("/proc/meminfo", "MemAvailable:")
+    if available is not None:
+        found.append(available * 1024)
+    for limit, usage in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                         ("/sys/fs/cgroup/memory/memory.limit_in_bytes", "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        cap, used = _first_number(limit), _first_number(usage)
+        if cap is not None and used is not None and cap < 2**60:  # v2 writes no limit as "max", v1 as ~2**63
+            found.append(max(cap - used, 0))
+    soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    size = _first_number("/proc/self/status", "VmSize:")
+    if soft != resource.RLIM_INFINITY and size is not None:
+        found.append(max(soft - size * 1024, 0))
+    return min(found) if found else None
+
+
+def _gib(n_bytes: float) -> str:
+    """1.5 * 2**30 -> '1.5 GiB' (TiB from 1024 GiB)."""
+    gib = n_bytes / 2**30
+    return f"{gib / 1024:,.1f} TiB" if gib >= 1024 else f"{gib:,.1f} GiB"
+
+
+def check_memory_for(plans: list[PassPlan], model_rate: int, *, rate: float | None, iters: int | None) -> None:
+    """InputError, saying the estimate, when `estimate_memory` exceeds `available_memory`
+    (nothing is refused where the available memory is unknown)."""
+    need, have = estimate_memory(plans, model_rate), available_memory()
+    if have is None or need <= have:
+        return
+    asked = f"{{rate}} {rate:g}" if rate is not None else (f"{{iters}} {iters}" if iters is not None else "the model's rate")
+    params = ["rate"] if rate is not None else (["iters"] if iters is not None else [])
+    raise InputError(
+        f"{asked} makes {plans[-1].n_out:,} points in {len(plans)} pass{'es' * (len(plans) != 1)} of x{model_rate} "
+        f"and needs about {_gib(need)} of memory, but {_gib(have)} is available; ask for fewer points, or pass "
+        "{check_memory=False} to start anyway", params=[*params, "check_memory=False"],
+    )
 
 
 def upsample_pass(
@@ -172,11 +232,14 @@ def upsample_points(
     spread: int = defaults.SPREAD_ITERS,
     on_pass: Callable[[int, int, int], None] | None = None,
     on_batch: Callable[[int, int], None] | None = None,
+    check_memory: bool = True,
 ) -> UpsampleResult:
     """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
 
     seed picks the first FPS seed of each pass, so the same input, seed and model give
     the same output bit for bit. refine, spread: see upsample_pass. on_pass(i, n_passes, n_patches_estimate) announces each pass.
+    check_memory: before the first pass, refuse work whose memory estimate (`estimate_memory`)
+    exceeds what the machine has available (see `check_memory_for`).
     Raises InputError for fewer than defaults.MIN_POINTS points.
     """
     if points.ndim != 2 or points.shape[1] != 3:
@@ -187,6 +250,8 @@ def upsample_points(
     if np.ptp(points, axis=0).max() <= defaults.MIN_PATCH_RADIUS:
         raise InputError("all points are at one location; there is no surface to upsample")
     plans = plan_passes(n, model.rate, rate=rate, iters=iters)
+    if check_memory:
+        check_memory_for(plans, model.rate, rate=rate, iters=iters)
     rng = np.random.default_rng(seed)
     result = UpsampleResult(points, float(rate if rate is not None else plans[-1].n_out / n))
     current = points

@@ -340,3 +340,35 @@ def test_reconstruct_file_keeps_file_normals(tmp_path):
 def test_reconstruct_file_suggests_the_normals_mode(tmp_path):
     with pytest.raises(InputError, match="--normals must be one of estimate, keep, got 'kep'; did you mean 'keep'"):
         rc.reconstruct_file(tmp_path / "x.xyz", normals="kep")
+
+
+
+@pytest.mark.parametrize("offset", [(1e6, 2e6, 3e5), (5e5, 4.2e6, 100.0)])
+def test_georeferenced_cloud_meshes_as_well_as_at_the_origin(offset):
+    """A unit sphere far from the origin is meshed at the origin and moved back (issue 15:
+    radius errors of 0.72-1.26 in place, 0.997-1.006 at the origin)."""
+    far = rc.reconstruct_points(sphere_points(2000) + offset, depth=DEPTH, trim_quantile=0)
+    radius = np.linalg.norm(far.vertices - offset, axis=1)
+    assert far.orientation == "tangent-plane" and far.watertight
+    assert 0.98 < radius.min() and radius.max() < 1.02
+
+
+def test_only_clouds_far_from_the_origin_are_moved(monkeypatch):
+    """Within RECONSTRUCT_CENTRE_DIAGONALS bounding-box diagonals of the origin Poisson gets
+    the points as given (meshes stay bit for bit what they were); farther, centred ones."""
+    seen = []
+    real = rc.poisson_surface
+
+    def spy(points, normals, **options):
+        seen.append(points.copy())
+        return real(points, normals, **options)
+
+    monkeypatch.setattr(rc, "poisson_surface", spy)
+    near = sphere_points(1500) * 0.1 + 0.5  # 0.87 from the origin, 2.5 diagonals
+    rc.reconstruct_points(near, depth=DEPTH)
+    assert np.array_equal(seen[-1], near)
+    far = near + 1e4  # ~50,000 diagonals
+    mesh = rc.reconstruct_points(far, depth=DEPTH)
+    centre = (far.min(axis=0) + far.max(axis=0)) / 2
+    assert np.array_equal(seen[-1], far - centre)
+    assert np.abs(mesh.vertices.mean(axis=0) - centre).max() < 0.01

@@ -137,3 +137,30 @@ def test_clouds_with_duplicate_points_keep_every_candidate(tiny_model):
             res = upsample_points(cloud, Model(path), refine=False)
             assert res.points.shape == (4 * len(cloud), 3) and np.isfinite(res.points).all()
             assert np.abs(res.points).max() < 3  # outputs stay near the unit sphere, no garbage rows
+
+
+def test_estimate_memory_hand_computed():
+    from puup import defaults
+    from puup.pipeline import estimate_memory
+
+    plans = plan_passes(1000, 4, rate=16)  # 1000 -> 4000 -> 16000: the largest pass has 4 x 4000 candidates
+    assert estimate_memory(plans, 4) == defaults.UPSAMPLE_BYTES_PER_CANDIDATE * 16000
+
+
+def test_work_above_the_available_memory_is_refused_with_the_estimate(monkeypatch):
+    import puup.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "available_memory", lambda: 3 * 2**30)
+    plans = plan_passes(10**6, 4, rate=64)
+    with pytest.raises(InputError, match=r"^rate 64 makes 64,000,000 points in 3 passes of x4 and needs about 14.9 GiB "
+                                         r"of memory, but 3.0 GiB is available; .* pass check_memory=False"):
+        pipeline.check_memory_for(plans, 4, rate=64, iters=None)
+    monkeypatch.setattr(pipeline, "available_memory", lambda: None)  # unknown: nothing is refused
+    pipeline.check_memory_for(plans, 4, rate=64, iters=None)
+
+
+def test_available_memory_is_positive_here():
+    from puup.pipeline import available_memory
+
+    have = available_memory()
+    assert have is None or have > 0

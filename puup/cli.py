@@ -28,7 +28,7 @@ except ImportError:  # pragma: no cover - older typer on the real click
     from click import exceptions as click_errors
 
 # Flags of the library's parameters where the flag is not simply --name-with-dashes.
-FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks"}
+FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks", "check_memory=False": "--no-memory-check"}
 
 
 def flag_of(param: str) -> str:
@@ -50,7 +50,11 @@ class _OneLineErrors(typer.core.TyperGroup):
             sys.exit(2)
         except click_errors.UsageError as exc:
             where = exc.ctx.command_path if exc.ctx is not None else "puup"
-            err_console.print(f"[red]Error:[/red] {escape(exc.format_message())} (see {escape(where)} --help)", soft_wrap=True)
+            message = exc.format_message()
+            given = _given_value(exc, args[0] if args else kwargs.get("args"))
+            if given is not None and repr(given) not in message:
+                message += f", got {given!r}"
+            err_console.print(f"[red]Error:[/red] {escape(message)} (see {escape(where)} --help)", soft_wrap=True)
             sys.exit(2)
         except click_errors.ClickException as exc:
             err_console.print(f"[red]Error:[/red] {escape(exc.format_message())}", soft_wrap=True)
@@ -59,6 +63,21 @@ class _OneLineErrors(typer.core.TyperGroup):
             err_console.print("Aborted.")
             sys.exit(1)
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _given_value(exc: Exception, argv) -> str | None:
+    """The text given to the option a BadParameter is about (click's message leaves it out:
+    ``--rate abc`` says only that the input should be a number), from the command line."""
+    param = getattr(exc, "param", None)
+    if not isinstance(exc, click_errors.BadParameter) or param is None:
+        return None
+    tokens = list(sys.argv[1:] if argv is None else argv)
+    names = set(getattr(param, "opts", ())) | set(getattr(param, "secondary_opts", ()))
+    for i, token in enumerate(tokens):
+        name, eq, value = token.partition("=")
+        if name in names:
+            return value if eq else (tokens[i + 1] if i + 1 < len(tokens) else None)
+    return None
 
 
 app = typer.Typer(
@@ -74,12 +93,15 @@ err_console = Console(stderr=True, highlight=False)
 
 
 @contextmanager
-def handle_errors(verbose: bool = False):
-    """Map exceptions to the exit codes of the house style: 2 for bad input, 1 for failures."""
+def handle_errors(verbose: bool = False, *, arguments: dict[str, str] | None = None):
+    """Map exceptions to the exit codes of the house style: 2 for bad input, 1 for failures.
+    arguments: library parameters that this command takes as positional arguments, and how
+    its usage line names them (``{"model": "MODEL"}`` for ``puup info``)."""
+    arguments = arguments or {}
     try:
         yield
     except InputError as exc:
-        err_console.print(f"[red]Error:[/red] {escape(exc.render(flag_of))}", soft_wrap=True)
+        err_console.print(f"[red]Error:[/red] {escape(exc.render(lambda p: arguments.get(p) or flag_of(p)))}", soft_wrap=True)
         raise typer.Exit(2)
     except (typer.Exit, typer.Abort, KeyboardInterrupt):
         raise
@@ -173,6 +195,11 @@ def upsample(
         False, "--reconstruct", help="Then mesh the output as `puup reconstruct` does (writes OUTPUT_mesh.ply).",
         rich_help_panel=OUTPUT_PANEL,
     ),
+    memory_check: bool = typer.Option(
+        True, "--memory-check/--no-memory-check", help="Before the work, refuse a rate whose memory estimate exceeds "
+        "what the machine has available (the message says both); --no-memory-check starts anyway.",
+        rich_help_panel=MODEL_PANEL,
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=OUTPUT_PANEL),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout instead of the path.", rich_help_panel=OUTPUT_PANEL),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
@@ -182,16 +209,18 @@ def upsample(
     Example: puup upsample scan.ply            (x4 with the bundled model, writes scan_x4.ply)
              puup upsample scan.pcd --iters 2  (x16 in two passes)
     """
-    from puup.api import Upsampler
+    from puup.api import Upsampler, check_upsample_output
 
     with handle_errors(verbose):
+        # Every output problem is found before the model is read; only the default name of
+        # an --iters output waits for the model's rate.
+        early = check_upsample_output(input, output, output_rate=rate, force=force)
+        if reconstruct and early is not None:
+            _check_upsample_mesh(early, force)
         up = Upsampler(model, precision=precision, threads=threads, device=device)
         out = up.check_output(input, output, rate=rate, iters=iters, force=force)
-        if reconstruct:
-            from puup.io import check_mesh_output
-            from puup.meshing import default_mesh_path
-
-            check_mesh_output(default_mesh_path(out), force=force)
+        if reconstruct and early is None:
+            _check_upsample_mesh(out, force)
         progress, task = _start_progress(quiet), None
 
         def on_pass(i: int, n: int, n_in: int) -> None:
@@ -205,7 +234,8 @@ def upsample(
 
         try:
             done = up.upsample_file(input, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
-                                    refine=refine, spread=spread, on_pass=on_pass, on_batch=on_batch)
+                                    refine=refine, spread=spread, on_pass=on_pass, on_batch=on_batch,
+                                    check_memory=memory_check)
         finally:
             if progress is not None:
                 progress.stop()
@@ -227,6 +257,14 @@ def upsample(
                 say(mesh.summary())
 
 
+def _check_upsample_mesh(points_path: Path, force: bool) -> None:
+    """--reconstruct: the mesh beside the upsampled points must be writable too."""
+    from puup.io import check_mesh_output
+    from puup.meshing import default_mesh_path
+
+    check_mesh_output(default_mesh_path(points_path), force=force)
+
+
 @app.command(no_args_is_help=False)
 def info(
     model: Optional[Path] = typer.Argument(None, help="ONNX model file \\[default: the bundled model].", show_default=False),
@@ -240,7 +278,7 @@ def info(
     """
     from puup.model import Model
 
-    with handle_errors(verbose):
+    with handle_errors(verbose, arguments={"model": "MODEL"}):
         net = Model(model, probe=False)  # the metadata alone: a model with broken outputs can be inspected
         meta = net.info.metadata
         if as_json:
@@ -413,6 +451,9 @@ def eval_command(
             else:
                 out.print(_eval_summary_table(f"{pred.name} vs {mesh.name}", result.to_dict()))
         if not quiet:
+            for s in shapes:
+                if s.scale_note:
+                    warn(f"{s.name}: {s.scale_note}")
             approx = any(s.emd_exact is False for s in shapes)
             seconds = result.seconds
             say(
@@ -519,16 +560,16 @@ def train(
     runs: Path = typer.Option(Path("runs"), "--runs", help="Folder holding the runs.", rich_help_panel="Run"),
     config: str = typer.Option("fast", "--config", "-c", help="Recipe: 'fast' (256 -> 1024, CPU) or 'paper' (1024 -> 4096).", rich_help_panel="Recipe"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop after this many minutes of this invocation.", rich_help_panel="Budget", show_default=False),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Stop at this total step count [default: the recipe's epochs].", rich_help_panel="Budget", show_default=False),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Stop at this total step count \\[default: the recipe's epochs].", rich_help_panel="Budget", show_default=False),
     resume: bool = typer.Option(False, "--resume", help="Continue RUNS/NAME from its last checkpoint.", rich_help_panel="Run"),
     seed: int = typer.Option(0, "--seed", help="Seed of initialisation, batches and augmentation.", rich_help_panel="Run"),
     device: str = typer.Option("cpu", "--device", help="torch device: cpu or cuda.", rich_help_panel="Run"),
-    val: Optional[Path] = typer.Option(None, "--val", help="Folder of validation meshes [default: a 'val' folder beside DATA, if any].", rich_help_panel="Run", show_default=False),
+    val: Optional[Path] = typer.Option(None, "--val", help="Folder of validation meshes \\[default: a 'val' folder beside DATA, if any].", rich_help_panel="Run", show_default=False),
     val_every: int = typer.Option(200, "--val-every", help="Validate (and checkpoint) every this many steps; 0 = only at the end.", rich_help_panel="Run"),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Patches per step [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate [default: the recipe's 1e-3].", rich_help_panel="Recipe", show_default=False),
-    loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer [default: the recipe's].", rich_help_panel="Recipe", show_default=False),
-    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units [default: the paper's 0.03].", rich_help_panel="Recipe", show_default=False),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Patches per step \\[default: the recipe's].", rich_help_panel="Recipe", show_default=False),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate \\[default: the recipe's 1e-3].", rich_help_panel="Recipe", show_default=False),
+    loss: Optional[str] = typer.Option(None, "--loss", help="Reconstruction loss: emd or chamfer \\[default: the recipe's].", rich_help_panel="Recipe", show_default=False),
+    repulsion_h: Optional[float] = typer.Option(None, "--repulsion-h", help="Repulsion kernel width h in patch units \\[default: the paper's 0.03].", rich_help_panel="Recipe", show_default=False),
     jitter: float = typer.Option(0.0, "--jitter", help="Gaussian noise sigma on inputs (patch radius 1), for noise robustness.", rich_help_panel="Recipe"),
     noise: float = typer.Option(0.0, "--noise", help="Noise augmentation: largest per-patch Gaussian sigma on inputs (patch radius 1); each noisy patch draws its sigma in [0, NOISE].", rich_help_panel="Recipe"),
     noise_fraction: float = typer.Option(0.5, "--noise-fraction", help="Fraction of patches that get the noise augmentation.", rich_help_panel="Recipe"),
@@ -536,7 +577,7 @@ def train(
     nonuniform: float = typer.Option(0.0, "--nonuniform", help="Fraction of patches with non-uniform input subsets.", rich_help_panel="Recipe"),
     fps_inputs: float = typer.Option(defaults.TRAIN_FPS_INPUTS, "--fps-inputs", help="Fraction of patches whose input is an evenly spaced (farthest-point) subset.", rich_help_panel="Recipe"),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from the weights of this checkpoint (.pt of the same recipe), e.g. to fine-tune.", rich_help_panel="Run", show_default=False),
-    patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help="Patches cut from each mesh [default: 100].", rich_help_panel="Recipe", show_default=False),
+    patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help="Patches cut from each mesh \\[default: 100].", rich_help_panel="Recipe", show_default=False),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads.", rich_help_panel="Run", show_default=False),
     export: bool = typer.Option(True, "--export/--no-export", help="Export best.pt to RUNS/NAME/model.onnx at the end.", rich_help_panel="Run"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.", rich_help_panel="Run"),
@@ -548,29 +589,38 @@ def train(
              puup upsample scan.ply --model runs/mine/model.onnx
     """
     with handle_errors(verbose):
+        # Everything the command line alone can check is checked before torch is imported.
         if not data.is_dir():
             raise InputError(f"DATA {data} is not a folder; give a folder of meshes")
-        try:
-            from training.loop import TrainOptions, train as run_training
-        except ImportError as exc:
-            raise InputError(f"puup train needs torch ({exc}); install with: pip install torch==2.13.0 'puup[train]'") from None
         if val is None and (data.parent / "val").is_dir() and data.resolve() != (data.parent / "val").resolve():
             val = data.parent / "val"
         if val is not None and not val.is_dir():
             raise InputError(f"--val {val} is not a folder")
         if not (0 <= nonuniform <= 1 and 0 <= fps_inputs <= 1 and nonuniform + fps_inputs <= 1):
             raise InputError(f"--nonuniform ({nonuniform}) and --fps-inputs ({fps_inputs}) must be in [0, 1] and sum to at most 1")
+        if not 0 <= noise_fraction <= 1:
+            raise InputError(f"--noise-fraction must be in [0, 1], got {noise_fraction}")
+        if not noise >= 0 or not jitter >= 0:
+            raise InputError(f"--noise ({noise}) and --jitter ({jitter}) must be >= 0")
         if init is not None and not init.is_file():
             raise InputError(f"--init {init} is not a file; give a checkpoint such as runs/NAME/best.pt or a model .onnx")
         if repulsion_h is not None and not repulsion_h > 0:
             raise InputError(f"--repulsion-h must be > 0, got {repulsion_h}")
         if loss is not None and loss not in ("emd", "chamfer"):
             raise InputError(f"--loss must be emd or chamfer, got {loss!r}")
+        try:
+            val_noise_levels = tuple(float(v) for v in val_noise.split(",") if v.strip())
+        except ValueError:
+            raise InputError(f"--val-noise must be comma-separated numbers such as 0.01,0.02, got {val_noise!r}") from None
+        try:
+            from training.loop import TrainOptions, train as run_training
+        except ImportError as exc:
+            raise InputError(f"puup train needs torch ({exc}); install with: pip install torch==2.13.0 'puup[train]'") from None
         opts = TrainOptions(
             data_dir=data, name=name, runs_dir=runs, config=config, max_minutes=max_minutes, steps=steps, resume=resume,
             seed=seed, device=device, val_dir=val, val_every=val_every, batch_size=batch_size, learning_rate=lr, loss=loss,
             repulsion_h=repulsion_h, jitter=jitter, noise_max=noise, noise_fraction=noise_fraction,
-            val_noise=tuple(float(v) for v in val_noise.split(",") if v.strip()), nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
+            val_noise=val_noise_levels, nonuniform=nonuniform, fps_inputs=fps_inputs, init=init, patches_per_mesh=patches_per_mesh, threads=threads,
             export=export,
         )
         try:

@@ -100,6 +100,11 @@ def read_las(path: Path) -> PointCloud:
         raise InputError(
             f"LAS file {path} could not be read ({exc}); check it is a LAS/LAZ file or re-export it"
         ) from None
+    except BaseException as exc:
+        # lazrs's Rust panics reach Python as pyo3's PanicException, a BaseException
+        if type(exc).__name__ != "PanicException":
+            raise
+        raise InputError(f"LAS file {path} could not be decoded ({exc}); re-export it") from None
     _check_las_length(path, n_declared, n_read)
     joined = {key: np.concatenate(values) for key, values in parts.items()}
     columns: Columns = {axis: (np.asarray(joined[axis], dtype=np.float64), np.dtype("f8")) for axis in "xyz"}
@@ -155,17 +160,23 @@ def _check_las_sizes(path: Path) -> None:
                 f"data hold at most {(point_offset - header_size) // _VLR_HEADER_SIZE:,}"
             )
         at = header_size
+        laszip = None  # the LASzip record's data, which lazrs reads
         for i in range(n_vlrs):
-            at += _VLR_HEADER_SIZE + int.from_bytes(before_points[at + 20 : at + 22], "little")
-            if at > point_offset:
+            length = int.from_bytes(before_points[at + 20 : at + 22], "little")
+            if at + _VLR_HEADER_SIZE + length > point_offset:
                 raise _las_format_error(path, f"VLR {i + 1} of {n_vlrs:,} runs past the point data at byte {point_offset:,}")
+            if before_points[at + 2 : at + 18].rstrip(b"\0") == b"laszip encoded":
+                laszip = before_points[at + _VLR_HEADER_SIZE : at + _VLR_HEADER_SIZE + length]
+            at += _VLR_HEADER_SIZE + length
         n_points, n_evlrs, evlr_start = n_legacy, 0, 0
         if minor >= 4:
             evlr_start, n_evlrs, n_points = struct.unpack_from("<QIQ", head, 235)
         if format_id & 0x3F > 10:
             raise _las_format_error(path, f"point format {format_id & 0x3F}; LAS has formats 0-10")
-        compressed = bool(format_id & 0xC0)
+        compressed = bool(format_id & 0x80) and not format_id & 0x40  # as laspy reads the two bits
         if compressed:
+            if laszip is not None:
+                _check_laszip_record(path, laszip, record_length)
             _check_laz_chunk_table(path, file, point_offset, size)
         elif record_length and n_points * record_length > size - point_offset:
             raise InputError(
@@ -185,6 +196,17 @@ def _check_las_sizes(path: Path) -> None:
                 at += _EVLR_HEADER_SIZE + length
                 if at > size:
                     raise _las_format_error(path, f"EVLR {i + 1} of {n_evlrs:,} runs past the end of the file")
+
+
+def _check_laszip_record(path: Path, data: bytes, record_length: int) -> None:
+    """The LASzip VLR's item list (uint16 count at byte 32, then type, size, version per
+    item) must describe the point records: lazrs panics on an empty list."""
+    n_items = int.from_bytes(data[32:34], "little") if len(data) >= 34 else 0
+    if n_items == 0 or len(data) != 34 + 6 * n_items:
+        raise _las_format_error(path, f"LASzip record of {len(data)} bytes listing {n_items} items")
+    sizes = sum(int.from_bytes(data[36 + 6 * i : 38 + 6 * i], "little") for i in range(n_items))
+    if sizes != record_length:
+        raise _las_format_error(path, f"LASzip items of {sizes} bytes for point records of {record_length}")
 
 
 def _check_laz_chunk_table(path: Path, file: BinaryIO, point_offset: int, size: int) -> None:

@@ -432,7 +432,8 @@ def main(argv=None) -> int:
         "open3d": _version("open3d"),
         "machine": f"{_cpu_name()}, {os.cpu_count()} CPUs",
         "minutes": minutes,
-        "baselines": {k: getattr(baselines, k) for k in dir(baselines) if k.isupper()},
+        "baselines": {k: getattr(baselines, k) for k in dir(baselines)
+                      if k.isupper() and isinstance(getattr(baselines, k), (int, float, str, tuple, list))},
     }
     if args.out is not None:
         args.out.write_text(json.dumps({"config": config, "protocols": results}, indent=1) + "\n")

@@ -411,6 +411,9 @@ def _stage_las(path: Path, staging: _Staging) -> tuple[int, dict]:
         _raise_read_error(path, "laspy is not installed")
     if path.suffix.lower() == ".laz" and not laspy.LazBackend.detect_available():
         _raise_read_error(path, "no LAZ backend")
+    from puup.io.las import check_las_sizes
+
+    check_las_sizes(path)  # every size the header declares against the bytes there are, before laspy allocates
     try:
         with laspy.open(path) as reader:
             header = reader.header
@@ -1392,6 +1395,9 @@ def estimate_points(path: str | Path) -> int | None:
         if fmt == "las":
             import laspy
 
+            from puup.io.las import check_las_sizes
+
+            check_las_sizes(path)  # a header that lies (10^9 records) raises here instead of allocating
             with laspy.open(path) as reader:
                 return int(reader.header.point_count)
         with open(path, "rb") as file:
@@ -1421,6 +1427,8 @@ def chunked_mode_note(input: str | Path, *, asked: bool) -> str | None:
     if asked:
         return ""
     n = estimate_points(input)
+    if n is not None and Path(input).is_file() and n > Path(input).stat().st_size // 3:
+        n = None  # more points than the bytes could hold (3 one-byte coordinates each): the reader reports the lie
     if n is not None and n > defaults.CHUNK_POINT_BUDGET:
         return (
             f"{input} has about {n:,} points, more than {defaults.CHUNK_POINT_BUDGET:,} (puup.defaults.CHUNK_POINT_BUDGET); "

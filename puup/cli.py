@@ -28,7 +28,7 @@ except ImportError:  # pragma: no cover - older typer on the real click
     from click import exceptions as click_errors
 
 # Flags of the library's parameters where the flag is not simply --name-with-dashes.
-FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks"}
+FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks", "check_memory=False": "--no-memory-check"}
 
 
 def flag_of(param: str) -> str:
@@ -50,7 +50,11 @@ class _OneLineErrors(typer.core.TyperGroup):
             sys.exit(2)
         except click_errors.UsageError as exc:
             where = exc.ctx.command_path if exc.ctx is not None else "puup"
-            err_console.print(f"[red]Error:[/red] {escape(exc.format_message())} (see {escape(where)} --help)", soft_wrap=True)
+            message = exc.format_message()
+            given = _given_value(exc, args[0] if args else kwargs.get("args"))
+            if given is not None and repr(given) not in message:
+                message += f", got {given!r}"
+            err_console.print(f"[red]Error:[/red] {escape(message)} (see {escape(where)} --help)", soft_wrap=True)
             sys.exit(2)
         except click_errors.ClickException as exc:
             err_console.print(f"[red]Error:[/red] {escape(exc.format_message())}", soft_wrap=True)
@@ -59,6 +63,21 @@ class _OneLineErrors(typer.core.TyperGroup):
             err_console.print("Aborted.")
             sys.exit(1)
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _given_value(exc: Exception, argv) -> str | None:
+    """The text given to the option a BadParameter is about (click's message leaves it out:
+    ``--rate abc`` says only that the input should be a number), from the command line."""
+    param = getattr(exc, "param", None)
+    if not isinstance(exc, click_errors.BadParameter) or param is None:
+        return None
+    tokens = list(sys.argv[1:] if argv is None else argv)
+    names = set(getattr(param, "opts", ())) | set(getattr(param, "secondary_opts", ()))
+    for i, token in enumerate(tokens):
+        name, eq, value = token.partition("=")
+        if name in names:
+            return value if eq else (tokens[i + 1] if i + 1 < len(tokens) else None)
+    return None
 
 
 app = typer.Typer(
@@ -74,12 +93,15 @@ err_console = Console(stderr=True, highlight=False)
 
 
 @contextmanager
-def handle_errors(verbose: bool = False):
-    """Map exceptions to the exit codes of the house style: 2 for bad input, 1 for failures."""
+def handle_errors(verbose: bool = False, *, arguments: dict[str, str] | None = None):
+    """Map exceptions to the exit codes of the house style: 2 for bad input, 1 for failures.
+    arguments: library parameters that this command takes as positional arguments, and how
+    its usage line names them (``{"model": "MODEL"}`` for ``puup info``)."""
+    arguments = arguments or {}
     try:
         yield
     except InputError as exc:
-        err_console.print(f"[red]Error:[/red] {escape(exc.render(flag_of))}", soft_wrap=True)
+        err_console.print(f"[red]Error:[/red] {escape(exc.render(lambda p: arguments.get(p) or flag_of(p)))}", soft_wrap=True)
         raise typer.Exit(2)
     except (typer.Exit, typer.Abort, KeyboardInterrupt):
         raise
@@ -179,6 +201,11 @@ def upsample(
         False, "--reconstruct", help="Then mesh the output as `puup reconstruct` does (writes OUTPUT_mesh.ply).",
         rich_help_panel=OUTPUT_PANEL,
     ),
+    memory_check: bool = typer.Option(
+        True, "--memory-check/--no-memory-check", help="Before the work, refuse a rate whose memory estimate exceeds "
+        "what the machine has available (the message says both); --no-memory-check starts anyway.",
+        rich_help_panel=MODEL_PANEL,
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress or summary on stderr.", rich_help_panel=OUTPUT_PANEL),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout instead of the path.", rich_help_panel=OUTPUT_PANEL),
     verbose: bool = typer.Option(False, "--verbose", help="Show tracebacks of failures.", rich_help_panel=OUTPUT_PANEL),
@@ -206,9 +233,14 @@ def upsample(
              puup upsample scan.pcd --iters 2  (x16 in two passes)
              puup upsample big.laz --chunk-size 500 --workers 2  (in 500 m chunks on 2 processes)
     """
-    from puup.api import Upsampler
+    from puup.api import Upsampler, check_upsample_output
 
     with handle_errors(verbose):
+        # Every output problem is found before the model is read; only the default name of
+        # an --iters output waits for the model's rate.
+        early = check_upsample_output(input, output, output_rate=rate, force=force)
+        if reconstruct and early is not None:
+            _check_upsample_mesh(early, force)
         if denoise not in ("auto", "off"):
             try:
                 denoise = int(denoise)
@@ -225,11 +257,8 @@ def upsample(
                 chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
             )
         out = up.check_output(input, output, rate=rate, iters=iters, force=force)
-        if reconstruct:
-            from puup.io import check_mesh_output
-            from puup.meshing import default_mesh_path
-
-            check_mesh_output(default_mesh_path(out), force=force)
+        if reconstruct and early is None:
+            _check_upsample_mesh(out, force)
         progress, task = _start_progress(quiet), None
 
         def on_pass(i: int, n: int, n_in: int) -> None:
@@ -243,7 +272,8 @@ def upsample(
 
         try:
             done = up.upsample_file(input, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
-                                    refine=refine, spread=spread, denoise=denoise, on_pass=on_pass, on_batch=on_batch)
+                                    refine=refine, spread=spread, denoise=denoise, on_pass=on_pass, on_batch=on_batch,
+                                    check_memory=memory_check)
         finally:
             if progress is not None:
                 progress.stop()
@@ -315,6 +345,14 @@ def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, ra
         )
 
 
+def _check_upsample_mesh(points_path: Path, force: bool) -> None:
+    """--reconstruct: the mesh beside the upsampled points must be writable too."""
+    from puup.io import check_mesh_output
+    from puup.meshing import default_mesh_path
+
+    check_mesh_output(default_mesh_path(points_path), force=force)
+
+
 @app.command(no_args_is_help=False)
 def info(
     model: Optional[Path] = typer.Argument(None, help="ONNX model file \\[default: the bundled model].", show_default=False),
@@ -328,8 +366,8 @@ def info(
     """
     from puup.model import Model
 
-    with handle_errors(verbose):
-        net = Model(model)
+    with handle_errors(verbose, arguments={"model": "MODEL"}):
+        net = Model(model, probe=False)  # the metadata alone: a model with broken outputs can be inspected
         meta = net.info.metadata
         if as_json:
             print_json({"path": str(net.path), **meta})
@@ -352,12 +390,19 @@ def info(
             ("commit", training.get("commit", "?")),
         ]
         if "val_cd" in scores:
-            rows.append(("validation", f"CD {scores['val_cd'] * 1e3:.3f}e-3, P2S {scores.get('val_p2s', float('nan')) * 1e3:.3f}e-3"))
+            rows.append(("validation", f"CD {_in_1e3(scores['val_cd'])}, P2S {_in_1e3(scores.get('val_p2s'))}"))
         table = Table(title=escape(str(net.path)), show_header=False)
         for key, value in rows:
             table.add_row(escape(key), escape(str(value)))
         Console().print(table)
         say("All metadata: puup info --json")
+
+
+def _in_1e3(value) -> str:
+    """A metric for `puup info`: ``0.000333`` -> ``0.333e-3``; anything not a number as it is."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return f"{value * 1e3:.3f}e-3"
+    return "?" if value is None else str(value)
 
 # ------------------------------------------------------------------ eval
 
@@ -494,6 +539,9 @@ def eval_command(
             else:
                 out.print(_eval_summary_table(f"{pred.name} vs {mesh.name}", result.to_dict()))
         if not quiet:
+            for s in shapes:
+                if s.scale_note:
+                    warn(f"{s.name}: {s.scale_note}")
             approx = any(s.emd_exact is False for s in shapes)
             seconds = result.seconds
             say(

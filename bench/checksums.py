@@ -77,13 +77,16 @@ def cases(tmp: Path) -> list[tuple[str, list[str], Path | None]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--puup", default=shutil.which("puup"), help="the puup executable")
+    parser.add_argument("--upsample-args", default="", help="extra flags for every upsample command, e.g. '--denoise off' "
+                        "(to compare with a release that had no such step)")
     args = parser.parse_args()
+    extra = args.upsample_args.split()
     if not args.puup:
         raise SystemExit("Error: no puup on PATH; install the project (pip install -e .) or pass --puup")
     with tempfile.TemporaryDirectory(prefix="puup-checksums-") as tmp:
         for name, argv, out in cases(Path(tmp)):
-            run = subprocess.run([args.puup, *argv, "--quiet"] if argv[0] != "info" else [args.puup, *argv],
-                                 capture_output=True, timeout=1800)
+            command = [args.puup, *argv] + (["--quiet"] if argv[0] != "info" else []) + (extra if argv[0] == "upsample" else [])
+            run = subprocess.run(command, capture_output=True, timeout=1800)
             if run.returncode != 0:
                 print(f"FAILED ({run.returncode})  {name}: {run.stderr.decode(errors='replace').strip()[-300:]}")
                 continue

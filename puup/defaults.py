@@ -53,10 +53,14 @@ DENOISE_SCALE = 300.0
 DENOISE_MIN_NEIGHBOURS = 12
 DENOISE_MAX_NEIGHBOURS = 64
 # Largest move of a denoised point, in estimated noise sigmas: a fit across a thin part cannot drag points far.
-DENOISE_MOVE_SIGMAS = 3.0
 # Weighted RMS residual of the denoising fit, in noise sigmas, above which a point stays: its neighbours are more
-# than one noisy sheet (thin parts, creases).
-DENOISE_RESIDUAL_SIGMAS = 1.5
+# than one noisy sheet (thin parts, creases). Chosen together on the six train meshes above plus four hard ones
+# (angle_block, boot, part, turbine), CD x1e-3 six / hard at 0.5 % and 1 % noise, (move, residual):
+# (3, 1.5) 0.340 / 1.276, 0.613 / 1.572; (2, 1.5) 0.337 / 1.274, 0.598 / 1.526; (2, 1.25) 0.326 / 1.051,
+# 0.596 / 1.244; (2, 1.1) 0.316 / 0.917, 0.763 / 1.244; (2, 1.0) 0.307 / 0.787, 0.839 / 1.195. A tighter gate
+# helps at 0.5 % and hurts at 1 % (where the fits' own residual is ~1 sigma); 1.25 is best over both.
+DENOISE_MOVE_SIGMAS = 2.0
+DENOISE_RESIDUAL_SIGMAS = 1.25
 # Spreading between two projections (refine.spread_points): iterations of the spring step that pushes apart new
 # points closer than the target spacing. The network leaves clumps (on the ball mesh the 10th percentile of
 # nearest-neighbour distances is 0.3 x an even sampling's), and the holes beside them cost Chamfer distance.

@@ -59,7 +59,7 @@ class _OneLineErrors(typer.core.TyperGroup):
         except click_errors.ClickException as exc:
             err_console.print(f"[red]Error:[/red] {escape(exc.format_message())}", soft_wrap=True)
             sys.exit(exc.exit_code)
-        except click_errors.Abort:
+        except typer.Abort:
             err_console.print("Aborted.")
             sys.exit(1)
         sys.exit(rv if isinstance(rv, int) else 0)
@@ -151,7 +151,7 @@ CHUNK_PANEL = "Chunks (scans bigger than memory)"
 
 @app.command(no_args_is_help=True)
 def upsample(
-    input: Path = typer.Argument(..., help="Point cloud to upsample: .ply, .xyz/.txt/.pts, .pcd or .las/.laz.", show_default=False),
+    inputs: list[Path] = typer.Argument(..., metavar="INPUT...", help="Point cloud(s) to upsample: .ply, .xyz/.txt/.pts, .pcd or .las/.laz, or folders of them (one model session for all).", show_default=False),
     rate: Optional[float] = typer.Option(
         None, "--rate", "-r", help="Total upsampling factor, any real >= 1 \\[default: the model's rate ** iters].",
         rich_help_panel=MODEL_PANEL, show_default=False,
@@ -232,10 +232,20 @@ def upsample(
     Example: puup upsample scan.ply            (x4 with the bundled model, writes scan_x4.ply)
              puup upsample scan.pcd --iters 2  (x16 in two passes)
              puup upsample big.laz --chunk-size 500 --workers 2  (in 500 m chunks on 2 processes)
+             puup upsample scans/ -o dense/  (every point file of scans/, one model session)
     """
     from puup.api import Upsampler, check_upsample_output
 
     with handle_errors(verbose):
+        files = _expand_inputs(inputs)
+        if len(files) > 1 or inputs[0].is_dir():
+            return _upsample_many(
+                files, output, model=model, precision=precision, threads=threads, device=device, rate=rate, iters=iters,
+                seed=seed, refine=refine, spread=spread, denoise=denoise, xyz_only=xyz_only, force=force,
+                reconstruct=reconstruct, quiet=quiet, as_json=as_json, memory_check=memory_check,
+                chunked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)),
+            )
+        input = files[0]
         # Every output problem is found before the model is read; only the default name of
         # an --iters output waits for the model's rate.
         early = check_upsample_output(input, output, output_rate=rate, force=force)
@@ -296,6 +306,93 @@ def upsample(
                 sys.stdout.write(f"{mesh.path}\n")
             if not quiet:
                 say(mesh.summary())
+
+
+def _expand_inputs(inputs: list[Path]) -> list[Path]:
+    """The point files named, folders replaced by their point files (sorted, not recursive),
+    without the files that are another input's default output (``scan_x4.ply`` beside
+    ``scan.ply``), so a rerun does not upsample its own results."""
+    from puup.io import POINT_SUFFIXES
+
+    files: list[Path] = []
+    for path in inputs:
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in POINT_SUFFIXES)
+            if not found:
+                raise InputError(f"folder {path} has no point files ({', '.join(POINT_SUFFIXES)})")
+            files += found
+        else:
+            files.append(path)
+    stems = {(f.parent.resolve(), f.stem, f.suffix.lower()) for f in files}
+    import re
+
+    def is_output(f: Path) -> bool:
+        match = re.fullmatch(r"(.+)_x[0-9.]+", f.stem)
+        return match is not None and (f.parent.resolve(), match.group(1), f.suffix.lower()) in stems
+
+    kept = [f for f in files if not is_output(f)]
+    return list(dict.fromkeys(kept))  # each file once, in the order given
+
+
+def _upsample_many(files: list[Path], output: Optional[Path], *, model, precision, threads, device, rate, iters, seed, refine,
+                   spread, denoise, xyz_only, force, reconstruct, quiet, as_json, memory_check, chunked) -> None:
+    """`puup upsample A B ...` or a folder: one Upsampler (one onnxruntime session and one
+    warm-up) for every file; each output is written atomically beside its input, or into the
+    folder -o. Every output is checked before any file is read."""
+    import time
+
+    from puup.api import Upsampler, default_output_path
+
+    if chunked:
+        raise InputError("chunked mode (--chunk-size, --buffer, --workers, --scheduler) takes one input file")
+    if output is not None and not output.is_dir():
+        raise InputError(f"-o {output} must be an existing folder when upsampling {len(files)} files; create it first")
+    if denoise not in ("auto", "off"):
+        try:
+            denoise = int(denoise)
+        except ValueError:
+            raise InputError(f"--denoise must be auto, off or a neighbour count, got {denoise!r}") from None
+    t0 = time.perf_counter()
+    up = Upsampler(model, precision=precision, threads=threads, device=device)
+    total = up.output_rate(rate=rate, iters=iters)
+    outs = [up.check_output(f, None if output is None else output / default_output_path(f, total).name, rate=rate,
+                            iters=iters, force=force) for f in files]
+    if len(set(outs)) != len(outs):
+        raise InputError("two inputs would write the same output (same name in different folders); give -o per folder")
+    if reconstruct:
+        for out in outs:
+            _check_upsample_mesh(out, force)
+    progress = _start_progress(quiet)
+    task = progress.add_task("files", total=len(files)) if progress is not None else None
+    summaries, written = [], []
+    try:
+        for f, out in zip(files, outs):
+            try:
+                done = up.upsample_file(f, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
+                                        refine=refine, spread=spread, denoise=denoise, check_memory=memory_check)
+            except InputError as exc:
+                kept = f"; the {len(written)} finished outputs are kept" if written else ""
+                raise InputError(f"{f}: {exc.render()}{kept}") from None
+            written.append(done.path)
+            summaries.append(done.as_dict())
+            if reconstruct:
+                from puup.api import reconstruct as make_mesh
+
+                mesh = make_mesh(done.path, force=force)
+                summaries[-1]["mesh"] = str(mesh.path)
+            if not as_json:
+                sys.stdout.write(f"{done.path}\n")
+            if progress is not None:
+                progress.advance(task)
+    finally:
+        if progress is not None:
+            progress.stop()
+    seconds = time.perf_counter() - t0
+    if as_json:
+        print_json({"files": summaries, "seconds": seconds})
+    if not quiet:
+        points = sum(s["output_points"] for s in summaries)
+        say(f"Wrote {len(written)} files ({points:,} points; {seconds:.1f} s, {seconds / len(written):.2f} s per file)")
 
 
 def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, rate, iters, seed, refine, spread, threads,

@@ -246,7 +246,7 @@ BAD_MODEL = "--model {d}/garbage.onnx"
 CASES = [
     # ---------------------------------------------------------------- upsample: the input file
     Case("missing-input", "upsample {d}/nope.xyz", 2, ("nope.xyz", "does not exist")),
-    Case("input-is-folder", "upsample {d}/out", 2, ("out is a directory",)),
+    Case("input-folder-without-point-files", "upsample {d}/modeldir", 2, ("folder {d}/modeldir has no point files",)),
     Case("unknown-extension", "upsample {d}/scan.abc", 2, ("'.abc'",)),
     Case("mesh-extension", "upsample {d}/cube.off", 2, ("cube.off has unsupported extension '.off'",)),
     Case("empty", "upsample {d}/empty.xyz", 2, ("empty.xyz is empty",)),

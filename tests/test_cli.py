@@ -271,3 +271,44 @@ def test_denoise_flag_values(cloud, tmp_path):
     assert res.exit_code == 2 and "--denoise must be auto, off or a neighbour count in [6, 599], got 3" in res.stderr
     res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "c.xyz"), "--json", "--denoise", "off"])
     assert res.exit_code == 0 and json.loads(res.stdout)["denoise_k"] == 0 and json.loads(res.stdout)["noise_ratio"] is None
+
+
+def test_several_inputs_and_folders_share_one_session(tmp_path):
+    src = tmp_path / "scans"
+    src.mkdir()
+    for i in range(3):
+        write_xyz(src / f"s{i}.xyz", sphere(300, seed=i))
+    (src / "notes.md").write_text("not a point file")
+    out = tmp_path / "dense"
+    out.mkdir()
+    res = runner.invoke(app, ["upsample", str(src), "-o", str(out), "--quiet"])
+    assert res.exit_code == 0, res.stderr
+    assert res.stdout.split() == [str(out / f"s{i}_x4.xyz") for i in range(3)]
+    single = tmp_path / "single.xyz"
+    assert runner.invoke(app, ["upsample", str(src / "s1.xyz"), "-o", str(single), "--quiet"]).exit_code == 0
+    assert (out / "s1_x4.xyz").read_bytes() == single.read_bytes()  # the same bytes as one file alone
+    # beside the inputs, then a rerun skips those outputs as inputs and refuses to overwrite them
+    res = runner.invoke(app, ["upsample", str(src / "s0.xyz"), str(src / "s2.xyz"), "--quiet", "--json"])
+    assert res.exit_code == 0, res.stderr
+    assert [f["output_points"] for f in json.loads(res.stdout)["files"]] == [1200, 1200]
+    res = runner.invoke(app, ["upsample", str(src)])
+    assert res.exit_code == 2 and "s0_x4.xyz exists; pass --force" in res.stderr and "s0_x4_x4" not in res.stderr
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["-o", "{tmp}/missing"], "-o {tmp}/missing must be an existing folder when upsampling 2 files; create it first"),
+        (["--chunk-size", "10"], "chunked mode (--chunk-size, --buffer, --workers, --scheduler) takes one input file"),
+    ],
+)
+def test_several_inputs_errors(tmp_path, extra, message):
+    a, b = write_xyz(tmp_path / "a.xyz", sphere(100)), write_xyz(tmp_path / "b.xyz", sphere(100, seed=1))
+    res = runner.invoke(app, ["upsample", str(a), str(b), *[e.replace("{tmp}", str(tmp_path)) for e in extra]])
+    assert res.exit_code == 2 and res.stderr.strip() == "Error: " + message.replace("{tmp}", str(tmp_path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.xyz", "b.xyz"]
+
+
+def test_empty_folder_is_one_line(tmp_path):
+    res = runner.invoke(app, ["upsample", str(tmp_path)])
+    assert res.exit_code == 2 and res.stderr.strip().startswith(f"Error: folder {tmp_path} has no point files (")

@@ -52,11 +52,11 @@ def main() -> None:
             write_points(src / f"{path.stem}.xyz", sample_poisson_disk(v, mesh.faces, args.points, rng=np.random.default_rng(i)))
         load0 = os.getloadavg()
         t0 = time.perf_counter()
-        subprocess.run([puup, "upsample", str(src), "-o", str(out), "--quiet"], check=True)
+        subprocess.run([puup, "upsample", str(src), "-o", str(out), "--quiet"], check=True, stdout=subprocess.DEVNULL)
         one = time.perf_counter() - t0
         t0 = time.perf_counter()
         for f in sorted(src.iterdir()):
-            subprocess.run([puup, "upsample", str(f), "-o", str(out2 / f.name), "--quiet"], check=True)
+            subprocess.run([puup, "upsample", str(f), "-o", str(out2 / f.name), "--quiet"], check=True, stdout=subprocess.DEVNULL)
         each = time.perf_counter() - t0
         load1 = os.getloadavg()
         same = all((out / f"{f.stem}_x4.xyz").read_bytes() == (out2 / f.name).read_bytes() for f in src.iterdir())

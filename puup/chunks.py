@@ -188,6 +188,8 @@ class UpsampleOptions:
     seed: int = defaults.SEED
     refine: bool = True
     spread: int = defaults.SPREAD_ITERS
+    # each chunk estimates its own input's noise under "auto" (see the note in docs/usage.md)
+    denoise: str | int = "auto"
     xyz_only: bool = False
     threads: int | None = None
     device: str = "cpu"
@@ -811,7 +813,8 @@ def run_chunk(spec: ChunkSpec) -> ChunkResult:
     note = ""
     try:
         new = upsample_points(
-            points, model, rate=opts.rate, iters=opts.iters, seed=opts.seed, refine=opts.refine, spread=opts.spread
+            points, model, rate=opts.rate, iters=opts.iters, seed=opts.seed, refine=opts.refine, spread=opts.spread,
+            denoise=opts.denoise,
         ).points
     except InputError as exc:  # --rate and --iters were checked before: the chunk itself cannot be upsampled
         new, note = np.empty((0, 3)), f"not upsampled: {exc}"
@@ -1207,7 +1210,7 @@ def upsample_file_chunked(
         "chunk_size": chunk_size, "buffer": buffer, "axes": axes, "model": str(Path(model.path).resolve()),
         "model_size": model_stat.st_size, "model_mtime_ns": model_stat.st_mtime_ns, "output_format": part_suffix(output),
         "rate": options.rate, "iters": options.iters, "seed": options.seed, "refine": options.refine,
-        "spread": options.spread, "xyz_only": options.xyz_only, "puup": __version__,
+        "spread": options.spread, "denoise": options.denoise, "xyz_only": options.xyz_only, "puup": __version__,
     }  # fmt: skip
     if workers is not None and scheduler is not None:
         raise InputError("give --workers (a cluster on this machine) or --scheduler (an existing one), not both")

@@ -9,6 +9,7 @@ message is printed as plain text (file contents, paths and hints may hold ``[...
 from __future__ import annotations
 
 import json
+import re
 import sys
 import traceback
 from contextlib import contextmanager
@@ -251,19 +252,15 @@ def upsample(
         early = check_upsample_output(input, output, output_rate=rate, force=force)
         if reconstruct and early is not None:
             _check_upsample_mesh(early, force)
-        if denoise not in ("auto", "off"):
-            try:
-                denoise = int(denoise)
-            except ValueError:
-                raise InputError(f"--denoise must be auto, off or a neighbour count, got {denoise!r}") from None
+        denoise = _parse_denoise(denoise)
         up = Upsampler(model, precision=precision, threads=threads, device=device)
         from puup.chunks import chunked_mode_note
 
         note = chunked_mode_note(input, asked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)))
         if note is not None:
             return _upsample_chunked(
-                input, output, up.model, note, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, threads=threads,
-                xyz_only=xyz_only, force=force, reconstruct=reconstruct, quiet=quiet, as_json=as_json,
+                input, output, up.model, note, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread,
+                denoise=denoise, threads=threads, xyz_only=xyz_only, force=force, reconstruct=reconstruct, quiet=quiet, as_json=as_json,
                 chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
             )
         out = up.check_output(input, output, rate=rate, iters=iters, force=force)
@@ -308,6 +305,16 @@ def upsample(
                 say(mesh.summary())
 
 
+def _parse_denoise(text: str) -> str | int:
+    """--denoise as upsample_points takes it: "auto", "off" or a neighbour count."""
+    if text in ("auto", "off"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(f"--denoise must be auto, off or a neighbour count, got {text!r}") from None
+
+
 def _expand_inputs(inputs: list[Path]) -> list[Path]:
     """The point files named, folders replaced by their point files (sorted, not recursive),
     without the files that are another input's default output (``scan_x4.ply`` beside
@@ -324,7 +331,6 @@ def _expand_inputs(inputs: list[Path]) -> list[Path]:
         else:
             files.append(path)
     stems = {(f.parent.resolve(), f.stem, f.suffix.lower()) for f in files}
-    import re
 
     def is_output(f: Path) -> bool:
         match = re.fullmatch(r"(.+)_x[0-9.]+", f.stem)
@@ -347,11 +353,7 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, precisio
         raise InputError("chunked mode (--chunk-size, --buffer, --workers, --scheduler) takes one input file")
     if output is not None and not output.is_dir():
         raise InputError(f"-o {output} must be an existing folder when upsampling {len(files)} files; create it first")
-    if denoise not in ("auto", "off"):
-        try:
-            denoise = int(denoise)
-        except ValueError:
-            raise InputError(f"--denoise must be auto, off or a neighbour count, got {denoise!r}") from None
+    denoise = _parse_denoise(denoise)
     t0 = time.perf_counter()
     up = Upsampler(model, precision=precision, threads=threads, device=device)
     total = up.output_rate(rate=rate, iters=iters)
@@ -395,8 +397,8 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, precisio
         say(f"Wrote {len(written)} files ({points:,} points; {seconds:.1f} s, {seconds / len(written):.2f} s per file)")
 
 
-def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, rate, iters, seed, refine, spread, threads,
-                      xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers, scheduler) -> None:
+def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, rate, iters, seed, refine, spread, denoise,
+                      threads, xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers, scheduler) -> None:
     """`puup upsample` in chunks (puup.chunks): notes and a progress bar of chunks on stderr, the path or JSON on stdout."""
     from puup.chunks import UpsampleOptions, upsample_file_chunked
 
@@ -419,7 +421,8 @@ def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, ra
         if not quiet:
             (progress.console if progress is not None else err_console).print(escape(message), soft_wrap=True)
 
-    options = UpsampleOptions(rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, xyz_only=xyz_only, threads=threads, device=net.device)
+    options = UpsampleOptions(rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, denoise=denoise,
+                              xyz_only=xyz_only, threads=threads, device=net.device)
     try:
         result = upsample_file_chunked(
             input, out_path, model_path=net.path, chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,

@@ -15,7 +15,7 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, project_to_surface, spread_points
+from puup.refine import NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, project_to_surface, spread_points
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -58,7 +58,7 @@ class UpsampleResult:
     points: np.ndarray
     rate: float
     passes: list[PassStats] = field(default_factory=list)
-    noise: object = None
+    noise: NoiseEstimate | None = None
     denoise_k: int = 0
     denoise_s: float = 0.0
 

@@ -510,3 +510,19 @@ def test_without_dask_chunks_run_in_process_and_workers_ask_for_it(tmp_path, ref
     with pytest.raises(InputError, match=r"--workers and --scheduler need Dask: pip install 'puup\[dask\]'"):
         run(src, tmp_path / "b.ply", tiny_path, workers=2)
     assert not chunks.work_dir_for(tmp_path / "b.ply").exists()
+
+
+def test_every_chunk_gets_the_denoise_option(tmp_path, cloud_file, tiny_path, monkeypatch):
+    import puup.pipeline as pipeline
+
+    seen = []
+    real = pipeline.upsample_points
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("denoise"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "upsample_points", spy)
+    chunks.upsample_file_chunked(cloud_file, tmp_path / "off.ply", model_path=tiny_path, chunk_size=60.0,
+                                 options=chunks.UpsampleOptions(denoise="off"))
+    assert len(seen) > 1 and set(seen) == {"off"}

@@ -317,12 +317,31 @@ class PointIndex:
         """A read-only memory map of the table (callers touch only the rows they need)."""
         return open_table(self.table_path, self.dtype)
 
+    def rows(self, cell_id: int) -> np.ndarray:
+        """Cell ``cell_id``'s rows, read into memory (`read_rows`)."""
+        return read_rows(self.table_path, self.dtype, int(self.offsets[cell_id]), int(self.offsets[cell_id + 1]))
+
 
 def open_table(path: str | Path, dtype: np.dtype) -> np.ndarray:
     """Read-only memory map of a raw table of ``dtype`` records (an empty array for an empty file)."""
     if Path(path).stat().st_size == 0:
         return np.empty(0, dtype)
     return np.memmap(path, dtype=dtype, mode="r")
+
+
+def read_rows(path: str | Path, dtype: np.dtype, start: int, stop: int) -> np.ndarray:
+    """Records ``start:stop`` of a raw table of ``dtype``, by one plain read: unlike rows
+    copied out of a memory map, the file's pages do not count in this process's resident
+    set (its peak memory is what it keeps, not what it read)."""
+    count = stop - start
+    if count <= 0:
+        return np.empty(0, dtype)
+    with open(path, "rb") as file:
+        file.seek(start * dtype.itemsize)
+        rows = np.fromfile(file, dtype=dtype, count=count)
+    if len(rows) != count:
+        raise PuupError(f"{path} ended after {start + len(rows):,} of {stop:,} records; delete its work folder and run again")
+    return rows
 
 
 def _table_dtype(attributes) -> np.dtype:
@@ -441,6 +460,7 @@ def _stage_las(path: Path, staging: _Staging) -> tuple[int, dict]:
                     table["red"], table["green"], table["blue"] = chunk.red, chunk.green, chunk.blue
                 staging.add(table)
                 read += len(chunk)
+                del table, chunk  # not held while laspy reads the next block
     except InputError:
         raise
     except (laspy.LaspyException, ValueError, EOFError, OSError, RuntimeError) as exc:
@@ -646,6 +666,7 @@ def _sort_by_cell(
     counts = np.zeros(grid.n_cells, np.int64)
     for rows in read_blocks(staging, in_dtype, n):
         counts += np.bincount(grid.cell_of(table_points(rows)), minlength=grid.n_cells)
+        del rows
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     cursor = offsets[:-1].copy()
     with open(out, "wb") as file:
@@ -662,9 +683,12 @@ def _sort_by_cell(
                 converted[name] = values
             data = converted.tobytes()
             size = dtype.itemsize
+            view = memoryview(data)  # slices of a memoryview are not copies
             for cell, lo, k in zip(uniq.tolist(), first.tolist(), count.tolist()):
-                os.pwrite(file.fileno(), data[lo * size : (lo + k) * size], int(cursor[cell]) * size)
+                os.pwrite(file.fileno(), view[lo * size : (lo + k) * size], int(cursor[cell]) * size)
             cursor[uniq] += count
+            # the next block is read while these would still be held: free them first
+            del rows, cells, order, converted, data, view, values
     return offsets
 
 
@@ -723,25 +747,37 @@ def estimate_patch_radius(index: PointIndex, patch_size: int) -> float:
 
     Measured on CHUNK_RADIUS_POINTS points of each of up to CHUNK_RADIUS_CELLS cells
     (evenly spread over the non-empty cells), against the points of their cell and its
-    neighbours. Raises InputError when no such neighbourhood holds a patch's worth of points.
+    neighbours. Exact but frugal: the distances within the cell alone bound the true ones
+    from above, so of the neighbour cells only the points that near the cell are kept (read
+    one cell at a time): memory is about one cell, not nine. Raises InputError when no such
+    neighbourhood holds a patch's worth of points.
     """
     from scipy.spatial import cKDTree
 
-    table = index.table()
     counts = np.diff(index.offsets)
     cells = np.flatnonzero(counts)
     picks = cells[np.unique(np.linspace(0, len(cells) - 1, min(len(cells), defaults.CHUNK_RADIUS_CELLS)).astype(int))]
+    k = index.grid.axes
     radii = []
     for cell_id in picks:
         cell = tuple(int(v) for v in np.unravel_index(cell_id, index.grid.shape))
-        near = [table_points(table[index.offsets[c] : index.offsets[c + 1]]) for c in _neighbour_cells(cell, index.grid.shape)]
-        points = np.concatenate(near)
-        if len(points) <= patch_size:
+        around = [c for c in _neighbour_cells(cell, index.grid.shape) if c != cell_id and counts[c]]
+        if counts[cell_id] + counts[around].sum() <= patch_size:
             continue
-        own = table_points(table[index.offsets[cell_id] : index.offsets[cell_id + 1]])
-        step = max(1, len(own) // defaults.CHUNK_RADIUS_POINTS)
-        dist, _ = cKDTree(points).query(own[::step], k=patch_size + 1)
+        own = table_points(index.rows(cell_id))
+        queries = own[:: max(1, len(own) // defaults.CHUNK_RADIUS_POINTS)]
+        reach = np.inf
+        if len(own) > patch_size:  # an upper bound on every query's distance
+            reach = float(cKDTree(own).query(queries, k=patch_size + 1)[0][:, -1].max())
+        lo, hi = index.grid.core_bounds(cell)
+        near = [own]
+        for other in around:
+            points = table_points(index.rows(other))
+            near.append(points[np.all((points[:, :k] >= lo - reach) & (points[:, :k] <= hi + reach), axis=1)])
+            del points
+        dist, _ = cKDTree(np.concatenate(near)).query(queries, k=patch_size + 1)
         radii.append(dist[:, -1])
+        del near, own
     if not radii:
         raise InputError(
             f"--chunk-size {index.grid.size:g} is too small for this cloud: no chunk with its neighbours holds "
@@ -784,15 +820,16 @@ def peak_rss_mib() -> float:
 def load_chunk(spec: ChunkSpec) -> tuple[np.ndarray, np.ndarray]:
     """The chunk's input rows (a structured table: core first, then the halo in cell order)
     and ``is_core (M,) bool``."""
-    table = open_table(spec.index_path, np.dtype(list(spec.index_fields)))
-    core = np.asarray(table[spec.core_rows[0] : spec.core_rows[1]])
+    dtype = np.dtype(list(spec.index_fields))
+    core = read_rows(spec.index_path, dtype, *spec.core_rows)
     pieces = [core]
     lo, hi = np.asarray(spec.halo_lo), np.asarray(spec.halo_hi)
     k = len(spec.cell)
     for start, stop in spec.halo_rows:
-        rows = np.asarray(table[start:stop])
+        rows = read_rows(spec.index_path, dtype, start, stop)
         coords = table_points(rows)[:, :k]
         pieces.append(rows[np.all((coords >= lo) & (coords < hi), axis=1)])
+        del rows, coords
     is_core = np.zeros(sum(len(p) for p in pieces), bool)
     is_core[: len(core)] = True
     return np.concatenate(pieces), is_core

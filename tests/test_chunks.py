@@ -213,6 +213,53 @@ def test_patch_radius_matches_the_density(tmp_path):
         chunks.estimate_patch_radius(chunks.build_index(src, work, chunk_size=2.0), 256)
 
 
+def brute_force_radius(index: chunks.PointIndex, patch_size: int) -> float:
+    """estimate_patch_radius by its definition: each picked cell's sampled points against
+    every point of the cell and its neighbours."""
+    table = np.asarray(index.table())
+    counts = np.diff(index.offsets)
+    cells = np.flatnonzero(counts)
+    picks = cells[np.unique(np.linspace(0, len(cells) - 1, min(len(cells), defaults.CHUNK_RADIUS_CELLS)).astype(int))]
+    radii = []
+    for cell_id in picks:
+        cell = tuple(int(v) for v in np.unravel_index(cell_id, index.grid.shape))
+        rows = [table[index.offsets[c] : index.offsets[c + 1]] for c in chunks._neighbour_cells(cell, index.grid.shape)]
+        points = chunks.table_points(np.concatenate(rows))
+        if len(points) <= patch_size:
+            continue
+        own = chunks.table_points(table[index.offsets[cell_id] : index.offsets[cell_id + 1]])
+        distances = np.linalg.norm(own[:: max(1, len(own) // defaults.CHUNK_RADIUS_POINTS), None] - points[None], axis=2)
+        radii.append(np.sort(distances, axis=1)[:, patch_size])
+    return float(np.median(np.concatenate(radii)))
+
+
+@pytest.mark.parametrize(("chunk_size", "patch_size", "mixed"), [(12.0, 64, True), (20.0, 128, True), (50.0, 64, False)])
+def test_patch_radius_equals_the_full_neighbourhood_definition(tmp_path, monkeypatch, chunk_size, patch_size, mixed):
+    # uneven density (a dense strip), so some cells hold fewer points than a patch and
+    # their search needs every neighbour point; others are bounded by their own points
+    monkeypatch.setattr(defaults, "CHUNK_RADIUS_CELLS", 1000)  # every cell is measured
+    points = np.concatenate([terrain(2500, 4), terrain(1500, 5, width=15.0)])
+    src = write_points(tmp_path / "t.ply", points)
+    work = tmp_path / "w"
+    work.mkdir()
+    index = chunks.build_index(src, work, chunk_size=chunk_size)
+    counts = np.diff(index.offsets)
+    assert (counts[counts > 0] <= patch_size).any() == mixed and (counts > patch_size).any()
+    assert chunks.estimate_patch_radius(index, patch_size) == pytest.approx(brute_force_radius(index, patch_size), rel=1e-12)
+
+
+def test_read_rows_reads_a_range_and_refuses_a_short_table(tmp_path):
+    dtype = np.dtype([("x", "<f8"), ("i", "<u2")])
+    table = np.zeros(10, dtype)
+    table["x"], table["i"] = np.arange(10) * 1.5, np.arange(10)
+    path = tmp_path / "t.bin"
+    path.write_bytes(table.tobytes())
+    np.testing.assert_array_equal(chunks.read_rows(path, dtype, 3, 7), table[3:7])
+    assert len(chunks.read_rows(path, dtype, 4, 4)) == 0
+    with pytest.raises(PuupError, match=r"ended after 10 of 12 records"):
+        chunks.read_rows(path, dtype, 8, 12)
+
+
 # ------------------------------------------------------------------ tasks: ownership, quality, seam
 
 

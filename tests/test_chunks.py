@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -395,6 +396,45 @@ def test_one_and_two_workers_give_the_same_bytes(tmp_path, reference_run, tiny_p
     assert one.engine == "LocalCluster(1)" and len(one.worker_peak_rss_mib) == 1
     assert len(two.worker_peak_rss_mib) == 2  # both workers ran chunks and reported their peak memory
     assert one.output.read_bytes() == data and two.output.read_bytes() == data
+
+
+def test_a_cluster_started_as_the_usage_doc_says_gives_the_same_bytes(tmp_path, reference_run, tiny_path):
+    """docs/usage.md's remote-cluster commands (`dask scheduler`, `dask worker`), as separate
+    processes that share only a scheduler file with this one, then `puup upsample --scheduler`."""
+    distributed = pytest.importorskip("dask.distributed")
+    import subprocess
+
+    src, data, _ = reference_run
+    address_file = tmp_path / "scheduler.json"
+    common = ["--scheduler-file", str(address_file), "--no-dashboard"]
+    scheduler = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", *common],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    worker = None
+    try:
+        for _ in range(600):  # the scheduler writes its address once it listens
+            if address_file.is_file() and address_file.stat().st_size:
+                break
+            assert scheduler.poll() is None, "dask scheduler exited"
+            time.sleep(0.05)
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "dask", "worker", "--nworkers", "2", "--nthreads", "1", "--local-directory", str(tmp_path), *common],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        address = json.loads(address_file.read_text())["address"]
+        with distributed.Client(address, timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+        out = tmp_path / "out.ply"
+        cli = CliRunner().invoke(
+            app, ["upsample", str(src), "-o", str(out), "--model", str(tiny_path), "--chunk-size", "50", "--buffer", "20",
+                  "--scheduler", address, "--quiet"],
+        )  # fmt: skip
+        assert cli.exit_code == 0, cli.output
+        assert out.read_bytes() == data
+    finally:
+        for process in (worker, scheduler):
+            if process is not None:
+                process.terminate()
+                process.wait(timeout=30)
 
 
 def _kill_first_attempt(spec, *, marker_dir: str):

@@ -3,10 +3,11 @@
 The flow, for a cloud of any size:
 
 1. `build_index`: one streaming read of the input (LAS/LAZ through laspy's chunk iterator,
-   binary PLY through a memory map; other formats are read whole once, see below) into a
-   staging table, then two passes over it that sort the points by grid cell into
-   ``index.npy`` (a structured table: x y z float64 and the attributes) with the row
-   offsets of every cell. Peak memory: one block of ``CHUNK_READ_POINTS`` rows.
+   binary PLY by block reads, XYZ/TXT/PTS and PCD through `puup.io.stream`; the rest is
+   read whole once, see below) into a staging table, then two passes over it that sort the
+   points by grid cell into ``index.npy`` (a structured table: x y z float64 and the
+   attributes) with the row offsets of every cell. Peak memory: one block of
+   ``CHUNK_READ_POINTS`` rows.
 2. `plan_chunks`: one chunk per non-empty cell. The grid is in the scan's own units
    (metres for a georeferenced scan), aligned to multiples of the chunk size, over XY for
    LiDAR-like clouds (LAS/LAZ input, or a z extent at most CHUNK_FLAT_RATIO of the larger
@@ -37,8 +38,8 @@ chunk its point count and sha256). A rerun with the same arguments skips the fin
 chunks; an input changed since, or other arguments, is an error. The folder is removed
 once the output is written.
 
-Memory limits that remain: text and PCD inputs and ASCII PLY (or PLY with float colours)
-are read whole once while the index is built; PCD output is assembled in memory.
+Memory limits that remain: ASCII PLY, PLY with float colours and PCD binary_compressed
+(one LZF stream) are read whole once while the index is built; PCD output is assembled in memory.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ import numpy as np
 from puup import __version__, defaults
 from puup.errors import InputError, PuupError
 from puup.io import atomic_output, point_format, read_points, write_points
+from puup.io.stream import read_blocks, stream_points
 
 # Format of manifest.json and index.json; a work folder of another version is not resumed.
 WORK_FORMAT_VERSION = 1
@@ -392,21 +394,6 @@ class _Staging:
         self.n += len(table)
 
 
-def read_blocks(path: Path, dtype: np.dtype, n: int, *, offset: int = 0, block: int | None = None) -> Iterator[np.ndarray]:
-    """The ``n`` records of ``dtype`` at byte ``offset`` of ``path``, CHUNK_READ_POINTS at a
-    time, by plain reads: unlike a memory map, the pages read do not stay in this process's
-    resident set, so its peak memory is one block whatever the file's size."""
-    block = block or defaults.CHUNK_READ_POINTS
-    with open(path, "rb") as file:
-        file.seek(offset)
-        for start in range(0, n, block):
-            count = min(block, n - start)
-            rows = np.fromfile(file, dtype=dtype, count=count)
-            if len(rows) != count:
-                raise PuupError(f"{path} ended after {start + len(rows):,} of {n:,} records")
-            yield rows
-
-
 def _stage_las(path: Path, staging: _Staging) -> tuple[int, dict]:
     """Stream a LAS/LAZ file into ``staging`` (colours as stored, uint16); returns
     (rows, source). Colours are turned into uint8 later, by the rule of read_points over
@@ -568,8 +555,21 @@ def _stage_ply(path: Path, staging: _Staging) -> tuple[int, int]:
     return rows, dropped
 
 
+def _stage_blocks(blocks: Iterator, staging: _Staging) -> tuple[int, int]:
+    """Stage the blocks of `puup.io.stream.stream_points`; returns (rows, rows dropped)."""
+    rows = dropped = 0
+    with contextlib.closing(blocks):  # on an error here too, the reader's scratch files go at once
+        for cloud in blocks:
+            dropped += cloud.n_dropped
+            if len(cloud.points):
+                staging.add(_cloud_to_table(cloud.points, cloud.attributes, _table_dtype(cloud.attributes)))
+                rows += len(cloud.points)
+    return rows, dropped
+
+
 def _stage_whole(path: Path, staging: _Staging) -> tuple[int, int]:
-    """Formats without a streaming reader: read_points once (memory then depends on the input)."""
+    """Inputs without a streaming reader (PCD binary_compressed, and the PLY that `_stage_ply`
+    leaves): read_points once (memory then depends on the input)."""
     cloud = read_points(path)
     staging.add(_cloud_to_table(cloud.points, cloud.attributes, _table_dtype(cloud.attributes)))
     return len(cloud.points), cloud.n_dropped
@@ -582,7 +582,7 @@ def build_index(
 
     chunk_size: cell edge in the cloud's units [default: `default_chunk_size`];
     axes: 2 (XY) or 3 (XYZ) [default: `choose_axes`]. Peak memory is one block of
-    CHUNK_READ_POINTS rows plus the (n_cells,) offsets, except for the formats
+    CHUNK_READ_POINTS rows (or lines) plus the (n_cells,) offsets, except for the inputs
     `_stage_whole` reads. Writes index.npy, offsets.npy and index.json (last: its presence
     marks a complete index). Raises InputError for bad files and values.
     """
@@ -603,6 +603,8 @@ def build_index(
             _, source = _stage_las(path, staging)
         elif fmt == "ply":
             _, dropped = _stage_ply(path, staging)
+        elif (blocks := stream_points(path, work_dir)) is not None:
+            _, dropped = _stage_blocks(blocks, staging)
         else:
             _, dropped = _stage_whole(path, staging)
         staging.file.close()

@@ -15,6 +15,7 @@ import pytest
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
+from io_files import pcd_bytes
 from puup import chunks, defaults
 from puup.chunks import Grid, UpsampleOptions
 from puup.cli import app
@@ -120,13 +121,12 @@ def test_index_holds_every_point_sorted_by_cell(tmp_path, monkeypatch, suffix):
     want = read_points(src)
     monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", 500)  # several blocks per pass
     real_read = chunks.read_points
-    if suffix in (".ply", ".las", ".laz"):  # streamed: the input itself is never read whole
 
-        def no_whole_read(path):
-            assert Path(path) != src, f"{src} was read whole"
-            return real_read(path)
+    def no_whole_read(path):  # streamed: the input itself is never read whole
+        assert Path(path) != src, f"{src} was read whole"
+        return real_read(path)
 
-        monkeypatch.setattr(chunks, "read_points", no_whole_read)
+    monkeypatch.setattr(chunks, "read_points", no_whole_read)
     work = tmp_path / "work"
     work.mkdir()
     index = chunks.build_index(src, work, chunk_size=30.0)
@@ -170,6 +170,252 @@ def test_las_colour_depth_is_decided_over_the_whole_file(tmp_path, monkeypatch):
     got = np.sort(chunks.table_attributes(np.asarray(index.table()))["colors"][:, 0])
     assert np.array_equal(got, np.sort(read_points(src).attributes["colors"][:, 0]))
     assert index.source["las_color_depth"] == 16
+
+
+# Lines (and rows) per block in the streaming tests: files of a few hundred points span many blocks.
+SMALL_BLOCK = 7
+
+
+def _rows_text(rows, *, sep=" ") -> str:
+    return "".join(sep.join(repr(float(v)) if v != int(v) else str(int(v)) for v in row) + "\n" for row in rows)
+
+
+def _normals(n: int, seed: int) -> np.ndarray:
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return np.round(v / np.linalg.norm(v, axis=1, keepdims=True), 6)
+
+
+def _text_case(name: str) -> tuple[str, str]:
+    """(file name, text) of the streaming cases: 300 terrain points and extra columns."""
+    xyz = terrain(300, 3)
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, size=(300, 3))
+    if name == "xyz3":
+        return "a.xyz", _rows_text(xyz)
+    if name == "intensity4":
+        return "a.txt", _rows_text(np.column_stack([xyz, rng.uniform(0, 900, 300)]))
+    if name == "normals6":
+        return "a.xyz", _rows_text(np.column_stack([xyz, _normals(300, 5)]))
+    if name == "colours6":
+        return "a.xyz", _rows_text(np.column_stack([xyz, rgb]))
+    if name == "late_non_unit":  # unit normals, but row 250 (block 36) is not: the columns are ignored
+        extra = _normals(300, 6)
+        extra[250] = [0.5, 0.5, 0.5]
+        return "a.xyz", _rows_text(np.column_stack([xyz, extra]))
+    if name == "late_fraction":  # 0 0 1 (whole numbers: colours) until row 280 starts real normals
+        extra = np.tile([0.0, 0.0, 1.0], (300, 1))
+        extra[280:] = _normals(20, 7)
+        return "a.xyz", _rows_text(np.column_stack([xyz, extra]))
+    if name == "late_byte_overflow":  # colours, but row 290 holds a 300: the columns are ignored
+        extra = rgb.astype(float)
+        extra[290, 1] = 300
+        return "a.xyz", _rows_text(np.column_stack([xyz, extra]))
+    if name == "commas_comments":  # CloudCompare-like: a header comment, commas, comments between rows
+        lines = _rows_text(np.column_stack([xyz, rgb]), sep=",").splitlines(keepends=True)
+        for at in (0, 40, 41, 200):
+            lines.insert(at, "// X,Y,Z,R,G,B\n" if at == 0 else "# scan line break, 2024\n\n")
+        return "a.txt", "".join(lines)
+    if name == "pts_count":  # comments and a blank line, then the count line, then x y z intensity r g b
+        rows = np.column_stack([xyz, rng.integers(-2048, 2048, 300), rgb])
+        return "a.pts", "# Leica\n\n// export\n300\n" + _rows_text(rows)
+    if name == "pts_late_count":  # the count line after more comment lines than one block holds
+        return "a.pts", "# c\n" * 20 + "300\n" + _rows_text(np.column_stack([xyz, rng.uniform(0, 1, 300)]))
+    if name == "non_finite":  # rows with NaN or inf coordinates are dropped, and counted
+        rows = np.column_stack([xyz, rgb]).astype(object)
+        for i in (3, 70, 71, 72, 73, 74, 75, 76, 77, 299):
+            rows[i, i % 3] = "nan" if i % 2 else "-inf"
+        return "a.xyz", "".join(" ".join(str(v) for v in row) + "\n" for row in rows)
+    raise KeyError(name)
+
+
+def _pcd_case(name: str) -> bytes:
+    """A PCD file of the streaming cases: 300 terrain points with packed or float colours."""
+    xyz = terrain(300, 8)
+    rng = np.random.default_rng(9)
+    columns = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
+    kind, colour = name.split("_")
+    if colour == "rgb":  # packed 0xAARRGGBB, with an intensity field
+        fields = [("x", "F", 8, 1), ("y", "F", 8, 1), ("z", "F", 8, 1), ("rgb", "U", 4, 1), ("intensity", "F", 4, 1)]
+        columns["rgb"] = rng.integers(0, 2**32, 300, dtype=np.uint32)
+        columns["intensity"] = rng.uniform(0, 900, 300)
+    else:  # float red green blue in 0..1, but for one row of a late block: read as 0..255 throughout
+        fields = [("x", "F", 8, 1), ("y", "F", 8, 1), ("z", "F", 8, 1)]
+        fields += [(c, "F", 4, 1) for c in ("red", "green", "blue")]
+        for i, c in enumerate(("red", "green", "blue")):
+            columns[c] = rng.uniform(0, 1, 300)
+            columns[c][260] = 1.0 if i else 37.0
+    columns["x"][[5, 150]] = np.nan  # dropped, and counted
+    return pcd_bytes(kind, fields, columns)
+
+
+def _index_files(work: Path) -> dict:
+    meta = json.loads((work / chunks.INDEX_META_NAME).read_text())
+    meta.pop("seconds")
+    files = {"index": chunks.INDEX_NAME, "offsets": chunks.OFFSETS_NAME}
+    return {key: (work / name).read_bytes() for key, name in files.items()} | {"meta": meta}
+
+
+def _forbid_whole_reads(monkeypatch, src: Path) -> None:
+    """Make every whole-file read of ``src`` (read_points, the text and PCD readers' bytes) fail."""
+    from puup.io import pcd, text
+
+    def guard(real):
+        def read(path, *args):
+            assert Path(path) != src, f"{src} was read whole"
+            return real(path, *args)
+
+        return read
+
+    monkeypatch.setattr(chunks, "read_points", guard(chunks.read_points))
+    monkeypatch.setattr(text, "read_point_bytes", guard(text.read_point_bytes))
+    monkeypatch.setattr(pcd, "read_point_bytes", guard(pcd.read_point_bytes))
+
+
+def _build_both_ways(tmp_path: Path, src: Path, monkeypatch) -> tuple[dict, dict]:
+    """The index files of `build_index` through `_stage_whole`, and streamed in SMALL_BLOCK blocks."""
+    whole, streamed = tmp_path / "whole", tmp_path / "streamed"
+    whole.mkdir(), streamed.mkdir()
+    with monkeypatch.context() as m:
+        m.setattr(chunks, "stream_points", lambda path, scratch: None)
+        chunks.build_index(src, whole, chunk_size=20.0)
+    with monkeypatch.context() as m:
+        m.setattr(defaults, "CHUNK_READ_POINTS", SMALL_BLOCK)
+        _forbid_whole_reads(m, src)
+        chunks.build_index(src, streamed, chunk_size=20.0)
+    assert sorted(p.name for p in streamed.iterdir()) == sorted(p.name for p in whole.iterdir())  # scratch removed
+    return _index_files(whole), _index_files(streamed)
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["xyz3", "intensity4", "normals6", "colours6", "late_non_unit", "late_fraction", "late_byte_overflow",
+     "commas_comments", "pts_count", "pts_late_count", "non_finite"],
+)  # fmt: skip
+def test_streamed_text_index_is_the_whole_read_index(tmp_path, monkeypatch, case):
+    name, body = _text_case(case)
+    src = tmp_path / name
+    src.write_text(body)
+    whole, streamed = _build_both_ways(tmp_path, src, monkeypatch)
+    assert streamed == whole
+    want = read_points(src)
+    assert whole["meta"]["n_points"] == len(want.points) and whole["meta"]["n_dropped"] == want.n_dropped
+    expected_attributes = {
+        "xyz3": [], "intensity4": ["intensity"], "normals6": ["normals"], "colours6": ["colors"],
+        "late_non_unit": [], "late_fraction": ["normals"], "late_byte_overflow": [], "commas_comments": ["colors"],
+        "pts_count": ["colors", "intensity"], "pts_late_count": ["intensity"], "non_finite": ["colors"],
+    }[case]  # fmt: skip
+    assert sorted(whole["meta"]["attributes"]) == expected_attributes == sorted(want.attributes)
+
+
+@pytest.mark.parametrize("case", ["ascii_rgb", "binary_rgb", "ascii_float", "binary_float"])
+def test_streamed_pcd_index_is_the_whole_read_index(tmp_path, monkeypatch, case):
+    src = tmp_path / "a.pcd"
+    src.write_bytes(_pcd_case(case))
+    whole, streamed = _build_both_ways(tmp_path, src, monkeypatch)
+    assert streamed == whole
+    want = read_points(src)
+    assert whole["meta"]["n_dropped"] == want.n_dropped == 2
+    if case.endswith("float"):  # red's 37 in row 260 makes all of red 0..255; green and blue stay 0..1
+        colors = want.attributes["colors"]
+        assert colors[:, 0].max() == 37 and np.sort(colors[:, 0])[-2] <= 1 and colors[:, 1].max() > 200
+
+
+def test_compressed_pcd_is_read_whole(tmp_path, monkeypatch):
+    points = terrain(200, 10)
+    fields = [("x", "F", 8, 1), ("y", "F", 8, 1), ("z", "F", 8, 1)]
+    src = tmp_path / "a.pcd"
+    src.write_bytes(pcd_bytes("binary_compressed", fields, {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}))
+    assert chunks.stream_points(src, tmp_path) is None
+    monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", SMALL_BLOCK)
+    work = tmp_path / "w"
+    work.mkdir()
+    assert chunks.build_index(src, work, chunk_size=20.0).n_points == 200
+
+
+def _bad_files() -> dict[str, tuple[str, bytes]]:
+    rows = _rows_text(terrain(40, 11)).splitlines(keepends=True)
+
+    def with_line(number: int, line: str, base=rows) -> bytes:  # ``line`` as line ``number`` (1-based)
+        return "".join(base[: number - 1] + [line] + base[number - 1 :]).encode()
+
+    xyz = terrain(40, 12)
+    good_pcd = _rows_text(np.column_stack([xyz, np.arange(40)])).splitlines(keepends=True)
+    fields = [("x", "F", 8, 1), ("y", "F", 8, 1), ("z", "F", 8, 1), ("rgb", "U", 4, 1)]
+    columns = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "rgb": np.arange(40)}
+    pcd = pcd_bytes("ascii", fields, columns).split(b"DATA ascii\n")[0] + b"DATA ascii\n"  # the header
+    return {
+        "bad_token_block_3": ("a.xyz", with_line(17, "1 2 x3\n")),
+        "columns_change_block_3": ("a.xyz", with_line(16, "1 2 3 4\n")),
+        "wider_from_block_3": ("a.xyz", "".join(rows[:14] + [r.rstrip() + " 1\n" for r in rows[14:]]).encode()),
+        "numpy_only_refuses": ("a.xyz", with_line(18, "1 2 1_000\n")),  # float() reads it, numpy does not
+        "pts_count_mismatch": ("a.pts", b"# c\n41\n" + "".join(rows).encode()),
+        "two_columns": ("a.xyz", b"".join(b"1 2\n" for _ in range(30)) + b"1 x\n"),
+        "too_few_columns": ("a.xyz", b"".join(b"1 2\n" for _ in range(30))),
+        "no_points": ("a.txt", b"# only\n// comments\n" * 20),
+        "blank": ("a.xyz", b"  \n\t\n" * 20),
+        "blank_with_cr": ("a.xyz", b"\n" * 20 + b"\r\r\n" + b"\n" * 20),
+        "all_non_finite": ("a.xyz", b"nan 1 2\n" * 30),
+        "pcd_bad_token_block_2": ("a.pcd", pcd + "".join(good_pcd[:10] + ["1 2 3 zz\n"] + good_pcd[10:]).encode()),
+        "pcd_truncated": ("a.pcd", pcd + "".join(good_pcd[:33]).encode()),
+        "pcd_width": ("a.pcd", pcd + _rows_text(xyz).encode()),
+        "pcd_binary_truncated": ("a.pcd", _pcd_case("binary_rgb")[:-100]),
+        "pcd_all_non_finite": ("a.pcd", pcd + b"".join(b"nan 1 2 3\n" for _ in range(40))),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_files()))
+def test_streamed_errors_are_read_points_errors(tmp_path, monkeypatch, case):
+    name, data = _bad_files()[case]
+    src = tmp_path / name
+    src.write_bytes(data)
+    with pytest.raises(InputError) as whole:
+        read_points(src)
+    monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", SMALL_BLOCK)
+    _forbid_whole_reads(monkeypatch, src)
+    work = tmp_path / "w"
+    work.mkdir()
+    with pytest.raises(InputError) as streamed:
+        chunks.build_index(src, work, chunk_size=20.0)
+    assert str(streamed.value) == str(whole.value)
+    lines = {"bad_token_block_3": 17, "columns_change_block_3": 16, "wider_from_block_3": 15, "pcd_bad_token_block_2": 22}
+    line = lines.get(case)
+    if line:  # the line number counts the lines of the blocks before
+        assert f" line {line}" in str(streamed.value)
+    assert list(work.iterdir()) == []
+
+
+def test_streaming_bounds_the_memory(tmp_path, monkeypatch):
+    """Peak Python allocations while streaming do not grow with the file (the whole read's do)."""
+    import tracemalloc
+
+    def peak_bytes(n: int, stream: bool) -> int:
+        src = tmp_path / f"a{n}.xyz"
+        src.write_text(_rows_text(np.column_stack([terrain(n, 13), np.random.default_rng(1).integers(0, 256, (n, 3))])))
+        work = tmp_path / f"w{n}{stream}"
+        work.mkdir()
+        with monkeypatch.context() as m:
+            m.setattr(defaults, "CHUNK_READ_POINTS", 1000)
+            if not stream:
+                m.setattr(chunks, "stream_points", lambda path, scratch: None)
+            tracemalloc.start()
+            try:
+                chunks.build_index(src, work, chunk_size=1000.0)
+                return tracemalloc.get_traced_memory()[1]
+            finally:
+                tracemalloc.stop()
+
+    small, big = peak_bytes(5_000, True), peak_bytes(40_000, True)
+    assert big < 1.5 * small, (small, big)
+    assert big < peak_bytes(40_000, False) / 4
+
+
+def test_a_block_wider_than_the_scan_says_is_still_an_error(tmp_path, monkeypatch):
+    """The backstop behind parse_text_table's scan (which always finds the changed line itself)."""
+    from puup.io import text
+
+    monkeypatch.setattr(text, "scan_text_lines", lambda *args, **kwargs: (None, 0))
+    with pytest.raises(InputError, match="has lines of 4 values after line 7 but earlier lines have 3"):
+        text.parse_text_table(tmp_path / "a.xyz", "1 2 3 4\n", line_offset=7, n_columns=3)
 
 
 def test_plan_partitions_the_points(tmp_path, cloud_file, tiny_path):

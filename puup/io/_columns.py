@@ -57,12 +57,28 @@ def read_point_bytes(path: Path) -> bytes:
     """The bytes of a point file; InputError when it holds nothing but whitespace."""
     data = path.read_bytes()
     if not data.strip():
-        raise InputError(f"point file {path} is empty; give a file with points")
+        raise empty_file_error(path)
     return data
 
 
-def finish_cloud(path: Path, fmt: str, columns: Columns, source: dict | None = None) -> PointCloud:
-    """Turn parsed columns into a PointCloud: float64 points, typed attributes, finite rows."""
+def empty_file_error(path: Path) -> InputError:
+    """The error for a point file that holds nothing but whitespace."""
+    return InputError(f"point file {path} is empty; give a file with points")
+
+
+def no_finite_points_error(path: Path, n: int) -> InputError:
+    """The error for a point file whose ``n`` rows all have a NaN or infinite coordinate."""
+    return InputError(f"point file {path} has no finite points (all {n:,} have a NaN or infinite coordinate)")
+
+
+def finish_cloud(
+    path: Path, fmt: str, columns: Columns, source: dict | None = None, *, color_peaks: dict[str, float] | None = None
+) -> PointCloud:
+    """Turn parsed columns into a PointCloud: float64 points, typed attributes, finite rows.
+
+    color_peaks: when ``columns`` are one block of a file, `color_peak` of each float colour
+    column (lower-case name) over the whole file, so `to_uint8` scales every block alike.
+    """
     lower = {name.lower(): value for name, value in columns.items()}
     points = np.stack([np.asarray(lower[axis][0], dtype=np.float64) for axis in "xyz"], axis=1)
     if len(points) == 0:
@@ -74,7 +90,8 @@ def finish_cloud(path: Path, fmt: str, columns: Columns, source: dict | None = N
             break
     for names in COLOR_NAMES:
         if all(name in lower for name in names):
-            attributes["colors"] = np.stack([to_uint8(*lower[n]) for n in names], axis=1)
+            peaks = color_peaks or {}
+            attributes["colors"] = np.stack([to_uint8(*lower[n], peak=peaks.get(n)) for n in names], axis=1)
             break
     else:
         for name in PACKED_COLOR_NAMES:
@@ -88,9 +105,7 @@ def finish_cloud(path: Path, fmt: str, columns: Columns, source: dict | None = N
     finite = np.isfinite(points).all(axis=1)
     n_dropped = int(len(points) - np.count_nonzero(finite))
     if n_dropped == len(points):
-        raise InputError(
-            f"point file {path} has no finite points (all {len(points):,} have a NaN or infinite coordinate)"
-        )
+        raise no_finite_points_error(path, len(points))
     if n_dropped:
         points = points[finite]
         attributes = {key: value[finite] for key, value in attributes.items()}
@@ -99,11 +114,12 @@ def finish_cloud(path: Path, fmt: str, columns: Columns, source: dict | None = N
     return PointCloud(np.ascontiguousarray(points), attributes, fmt, n_dropped, source)
 
 
-def to_uint8(values: np.ndarray, stored: np.dtype) -> np.ndarray:
+def to_uint8(values: np.ndarray, stored: np.dtype, *, peak: float | None = None) -> np.ndarray:
     """Colour channel (N,) of any stored dtype → (N,) uint8.
 
     uchar as is; ushort scaled by 255/65535; floats in 0..1 scaled by 255 (floats above 1
     are taken as 0..255); everything clipped to 0..255, NaN → 0.
+    peak: `color_peak` of the whole column when ``values`` is one block of it [default: of ``values``].
     """
     stored = np.dtype(stored)
     if np.asarray(values).dtype == np.uint8:
@@ -111,9 +127,15 @@ def to_uint8(values: np.ndarray, stored: np.dtype) -> np.ndarray:
     values = np.asarray(values, dtype=np.float64)
     if stored == np.uint16:
         values = values / 257.0
-    elif stored.kind == "f" and np.nanmax(values, initial=0.0) <= 1.0:
+    elif stored.kind == "f" and (color_peak(values) if peak is None else peak) <= 1.0:
         values = values * 255.0
     return np.clip(np.rint(np.nan_to_num(values)), 0, 255).astype(np.uint8)
+
+
+def color_peak(values: np.ndarray) -> float:
+    """Largest value of a float colour column (N,), NaN ignored, 0 when there is none: whether
+    `to_uint8` takes the column as 0..1. The peak of a file is the max of its blocks' peaks."""
+    return float(np.nanmax(np.asarray(values, dtype=np.float64), initial=0.0))
 
 
 def unpack_rgb(packed: np.ndarray) -> np.ndarray:

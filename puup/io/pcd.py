@@ -29,12 +29,17 @@ PCD_FLOAT32_TOLERANCE = 1e-6
 # compressed size is a lie, refused before the output buffer is allocated.
 LZF_MAX_EXPANSION = 88
 
+# Most lines a header may take up to and including its DATA line (10 keys, the rest comments or blank).
+PCD_MAX_HEADER_LINES = 65
+
 _PCD_TYPES = {
     ("F", 4): "f4", ("F", 8): "f8",
     ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8",
     ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
 }  # fmt: skip
 _PCD_DATA = ("ascii", "binary", "binary_compressed")
+# Comment marker of DATA ascii bodies.
+PCD_COMMENTS = ("#",)
 
 
 class _PcdField(NamedTuple):
@@ -43,20 +48,45 @@ class _PcdField(NamedTuple):
     count: int
 
 
-class _PcdHeader(NamedTuple):
+class PcdHeader(NamedTuple):
+    """A parsed PCD header: its fields, the points it declares, the DATA kind, the byte
+    offset of the body and the header's line count."""
+
     fields: list[_PcdField]
     n_points: int
     data: str  # one of _PCD_DATA
     body_offset: int
     n_lines: int
 
+    @property
+    def keys(self) -> list[str]:
+        """Field names, each '_' (padding, possibly several) made unique."""
+        return [f"_pad{i}" if f.name == "_" else f.name for i, f in enumerate(self.fields)]
+
+    @property
+    def width(self) -> int:
+        """Values per point of a DATA ascii line."""
+        return sum(f.count for f in self.fields)
+
+    @property
+    def record_size(self) -> int:
+        """Bytes per point of a DATA binary record."""
+        return sum(f.dtype.itemsize * f.count for f in self.fields)
+
+    def record_dtype(self) -> np.dtype:
+        """The structured dtype of a DATA binary record (build it only once the sizes are checked)."""
+        fields = zip(self.keys, self.fields)
+        return np.dtype([(k, f.dtype, (f.count,)) if f.count > 1 else (k, f.dtype) for k, f in fields])
+
 
 def _pcd_header_error(path: Path, detail: str) -> InputError:
     return InputError(f"PCD file {path} has a malformed header ({detail}); re-export it or convert it to .ply")
 
 
-def _parse_pcd_header(path: Path, data: bytes) -> _PcdHeader:
-    """Parse a PCD v0.7 header up to and including its DATA line."""
+def parse_pcd_header(path: Path, data: bytes) -> PcdHeader:
+    """Parse a PCD v0.7 header up to and including its DATA line (``data``: the file's bytes,
+    or its first lines: up to the DATA line or PCD_MAX_HEADER_LINES of them). Raises
+    InputError for a malformed header, no x y z fields, or no points."""
     entries: dict[str, list[str]] = {}
     offset = 0
     n_lines = 0
@@ -64,7 +94,7 @@ def _parse_pcd_header(path: Path, data: bytes) -> _PcdHeader:
         end = data.find(b"\n", offset)
         if end < 0:
             end = len(data)
-        if offset >= len(data) or n_lines > 64:
+        if offset >= len(data) or n_lines >= PCD_MAX_HEADER_LINES:
             raise _pcd_header_error(path, "no DATA line")
         line = data[offset:end].decode("ascii", errors="replace").strip()
         offset = end + 1
@@ -103,7 +133,13 @@ def _parse_pcd_header(path: Path, data: bytes) -> _PcdHeader:
         raise _pcd_header_error(path, "no valid POINTS or WIDTH line") from None
     if n_points < 0:
         raise _pcd_header_error(path, f"POINTS {n_points} is negative")
-    return _PcdHeader(fields, n_points, data_kind, offset, n_lines)
+    names = [f.name for f in fields]
+    for axis in "xyz":
+        if axis not in names or fields[names.index(axis)].count != 1:
+            raise InputError(f"PCD file {path} has no x, y, z fields; give a point file")
+    if n_points == 0:
+        raise InputError(f"point file {path} has no points; give a file with points")
+    return PcdHeader(fields, n_points, data_kind, offset, n_lines)
 
 
 def read_pcd(path: Path) -> PointCloud:
@@ -113,86 +149,105 @@ def read_pcd(path: Path) -> PointCloud:
 
 def _pcd_columns(path: Path, data: bytes) -> Columns:
     """Fields of a PCD file as columns; packed rgb/rgba come back as uint32."""
-    header = _parse_pcd_header(path, data)
-    fields, n = header.fields, header.n_points
-    names = [f.name for f in fields]
-    for axis in "xyz":
-        if axis not in names or fields[names.index(axis)].count != 1:
-            raise InputError(f"PCD file {path} has no x, y, z fields; give a point file")
-    if n == 0:
-        raise InputError(f"point file {path} has no points; give a file with points")
-    # '_' marks padding fields (possibly several): give them unique names.
-    keys = [f"_pad{i}" if f.name == "_" else f.name for i, f in enumerate(fields)]
-    values: dict[str, np.ndarray] = {}
+    header = parse_pcd_header(path, data)
+    n = header.n_points
     if header.data == "ascii":
         text = data[header.body_offset :].decode("ascii", errors="replace")
-        table = parse_text_table(path, text, max_rows=n, comments=("#",), line_offset=header.n_lines)
-        width = sum(f.count for f in fields)
-        if table.shape[0] < n:
-            raise InputError(
-                f"PCD file {path} is truncated: its header declares {n:,} points but only "
-                f"{table.shape[0]:,} lines follow; re-export the file"
-            )
-        if table.shape[1] != width:
-            raise InputError(
-                f"PCD file {path} line {header.n_lines + 1}: {table.shape[1]} values but the header declares "
-                f"{width}; re-export the file"
-            )
-        at = 0
-        for key, field in zip(keys, fields):
-            values[key] = table[:, at] if field.count == 1 else table[:, at : at + field.count]
-            at += field.count
-        for key, field in zip(keys, fields):
-            if key in PACKED_COLOR_NAMES and field.count == 1 and field.dtype.itemsize == 4:
-                values[key] = _ascii_packed_rgb(values[key])
-    elif header.data == "binary":
-        # The sizes the header declares are checked against the bytes there are before
-        # numpy is asked for a record type or an array of that size.
-        need = n * sum(f.dtype.itemsize * f.count for f in fields)
-        if len(data) - header.body_offset < need:
-            raise _pcd_truncated(path, n, need, len(data) - header.body_offset)
-        record = np.dtype([(k, f.dtype, (f.count,)) if f.count > 1 else (k, f.dtype) for k, f in zip(keys, fields)])
-        table = np.frombuffer(data, dtype=record, count=n, offset=header.body_offset)
-        values = {k: table[k] for k in keys}
-    else:
-        # binary_compressed: uint32 compressed size, uint32 raw size, LZF data whose raw
-        # bytes hold each non-padding field for all points in turn (structure of arrays).
-        stored = [(k, f) for k, f in zip(keys, fields) if f.name != "_"]
-        need = n * sum(f.dtype.itemsize * f.count for _, f in stored)
-        start = header.body_offset
-        if len(data) - start < 8:
-            raise _pcd_truncated(path, n, None, len(data) - start)
-        compressed_size, raw_size = struct.unpack_from("<II", data, start)
-        if len(data) - start - 8 < compressed_size:
-            raise _pcd_truncated(path, n, compressed_size + 8, len(data) - start)
-        if raw_size != need:
-            raise InputError(
-                f"PCD file {path} is corrupt: its compressed data holds {raw_size:,} bytes but {n:,} points "
-                f"of these fields need {need:,}; re-export the file"
-            )
-        if raw_size > LZF_MAX_EXPANSION * compressed_size:
-            raise InputError(
-                f"PCD file {path} is corrupt: it declares {raw_size:,} bytes of points but its {compressed_size:,} "
-                f"compressed bytes decode to at most {LZF_MAX_EXPANSION * compressed_size:,}; re-export the file"
-            )
-        try:
-            raw = decompress_lzf(data[start + 8 : start + 8 + compressed_size], raw_size)
-        except ValueError as exc:
-            raise InputError(f"PCD file {path} is corrupt ({exc}); re-export the file") from None
-        at = 0
-        for key, field in stored:
-            column = np.frombuffer(raw, dtype=field.dtype, count=n * field.count, offset=at)
-            values[key] = column if field.count == 1 else column.reshape(n, field.count)
-            at += column.nbytes
+        table = parse_text_table(path, text, max_rows=n, comments=PCD_COMMENTS, line_offset=header.n_lines)
+        check_pcd_ascii_table(path, header, table.shape[0], table.shape[1])
+        return pcd_table_columns(header, table)
+    if header.data == "binary":
+        check_pcd_binary_size(path, header, len(data) - header.body_offset)
+        records = np.frombuffer(data, dtype=header.record_dtype(), count=n, offset=header.body_offset)
+        return pcd_record_columns(header, records)
+    # binary_compressed: uint32 compressed size, uint32 raw size, LZF data whose raw
+    # bytes hold each non-padding field for all points in turn (structure of arrays).
+    keys = header.keys
+    stored = [(k, f) for k, f in zip(keys, header.fields) if f.name != "_"]
+    need = n * sum(f.dtype.itemsize * f.count for _, f in stored)
+    start = header.body_offset
+    if len(data) - start < 8:
+        raise _pcd_truncated(path, n, None, len(data) - start)
+    compressed_size, raw_size = struct.unpack_from("<II", data, start)
+    if len(data) - start - 8 < compressed_size:
+        raise _pcd_truncated(path, n, compressed_size + 8, len(data) - start)
+    if raw_size != need:
+        raise InputError(
+            f"PCD file {path} is corrupt: its compressed data holds {raw_size:,} bytes but {n:,} points "
+            f"of these fields need {need:,}; re-export the file"
+        )
+    if raw_size > LZF_MAX_EXPANSION * compressed_size:
+        raise InputError(
+            f"PCD file {path} is corrupt: it declares {raw_size:,} bytes of points but its {compressed_size:,} "
+            f"compressed bytes decode to at most {LZF_MAX_EXPANSION * compressed_size:,}; re-export the file"
+        )
+    try:
+        raw = decompress_lzf(data[start + 8 : start + 8 + compressed_size], raw_size)
+    except ValueError as exc:
+        raise InputError(f"PCD file {path} is corrupt ({exc}); re-export the file") from None
+    values: dict[str, np.ndarray] = {}
+    at = 0
+    for key, field in stored:
+        column = np.frombuffer(raw, dtype=field.dtype, count=n * field.count, offset=at)
+        values[key] = column if field.count == 1 else column.reshape(n, field.count)
+        at += column.nbytes
+    return _columns_of(header, values, packed_as_bits=True)
+
+
+def check_pcd_ascii_table(path: Path, header: PcdHeader, n_rows: int, n_columns: int) -> None:
+    """InputError unless a DATA ascii body parsed into ``n_rows`` x ``n_columns`` holds the
+    points and the values per point the header declares."""
+    if n_rows < header.n_points:
+        raise InputError(
+            f"PCD file {path} is truncated: its header declares {header.n_points:,} points but only "
+            f"{n_rows:,} lines follow; re-export the file"
+        )
+    if n_columns != header.width:
+        raise InputError(
+            f"PCD file {path} line {header.n_lines + 1}: {n_columns} values but the header declares "
+            f"{header.width}; re-export the file"
+        )
+
+
+def check_pcd_binary_size(path: Path, header: PcdHeader, have: int) -> None:
+    """InputError unless the ``have`` bytes after the header hold the DATA binary records
+    (checked before numpy is asked for a record type or an array of that size)."""
+    need = header.n_points * header.record_size
+    if have < need:
+        raise _pcd_truncated(path, header.n_points, need, have)
+
+
+def pcd_table_columns(header: PcdHeader, table: np.ndarray) -> Columns:
+    """Columns of DATA ascii rows ``table`` (R, header.width) float64; packed rgb/rgba (the
+    uint32 integer or the float holding its bits) as (R,) uint32."""
+    values: dict[str, np.ndarray] = {}
+    at = 0
+    for key, field in zip(header.keys, header.fields):
+        values[key] = table[:, at] if field.count == 1 else table[:, at : at + field.count]
+        if key in PACKED_COLOR_NAMES and field.count == 1 and field.dtype.itemsize == 4:
+            values[key] = _ascii_packed_rgb(values[key])
+        at += field.count
+    return _columns_of(header, values, packed_as_bits=False)
+
+
+def pcd_record_columns(header: PcdHeader, records: np.ndarray) -> Columns:
+    """Columns of DATA binary records (R,) of ``header.record_dtype()``; packed rgb/rgba as (R,) uint32."""
+    return _columns_of(header, {k: records[k] for k in header.keys}, packed_as_bits=True)
+
+
+def _columns_of(header: PcdHeader, values: dict[str, np.ndarray], *, packed_as_bits: bool) -> Columns:
+    """Columns of the fields in ``values`` (by `PcdHeader.keys`), padding left out; packed
+    colours of 4 bytes viewed as uint32 when ``packed_as_bits`` (binary data), other
+    rgb/rgba fields ignored."""
     columns: Columns = {}
-    for key, field in zip(keys, fields):
+    for key, field in zip(header.keys, header.fields):
         if key not in values or field.name == "_":
             continue
         column = values[key]
         if field.name in PACKED_COLOR_NAMES:
             if field.count != 1 or field.dtype.itemsize != 4:
                 continue  # not a packed 0xAARRGGBB colour: ignore it
-            if header.data != "ascii":
+            if packed_as_bits:
                 column = np.ascontiguousarray(column).view(np.uint32)
         columns[field.name] = (column, field.dtype)
     return columns

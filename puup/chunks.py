@@ -39,7 +39,7 @@ chunks; an input changed since, or other arguments, is an error. The folder is r
 once the output is written.
 
 Memory limits that remain: ASCII PLY, PLY with float colours and PCD binary_compressed
-(one LZF stream) are read whole once while the index is built; PCD output is assembled in memory.
+(one LZF stream) are read whole once while the index is built.
 """
 
 from __future__ import annotations
@@ -903,7 +903,8 @@ def _write_json(path: Path, obj: dict) -> None:
 
 def part_suffix(output: Path) -> str:
     """Extension of the part files for ``output``: its own, but .las for .laz (compressed once,
-    at the merge) and .ply for .pcd (PCD is assembled in memory from lossless parts)."""
+    at the merge) and .ply for .pcd (lossless float64 parts: the PCD's coordinate type is
+    chosen over the whole output at the merge)."""
     suffix = output.suffix.lower()
     return {".laz": ".las", ".pcd": ".ply"}.get(suffix, suffix)
 
@@ -912,7 +913,6 @@ class MergeStats(NamedTuple):
     path: Path
     n_points: int
     seconds: float
-    streamed: bool  # False: the output was assembled in memory (PCD)
 
 
 def merge_parts(parts: list[Path], output: Path, *, force: bool = False) -> MergeStats:
@@ -921,9 +921,9 @@ def merge_parts(parts: list[Path], output: Path, *, force: bool = False) -> Merg
     PLY: the first part's header with the total count, then every part's records; LAS/LAZ:
     every part's point records through laspy's writer, under the first part's header
     (all parts share its grid, point format and VLRs); XYZ/TXT: the lines; PTS: one count
-    line, then the lines. All of these stream (memory: one block). PCD: read_points of
-    every part and one write_points (memory: the output). Written to a temporary file and
-    renamed. Raises PuupError when no part has points.
+    line, then the lines; PCD (from PLY parts): `_merge_pcd`'s two passes. All of these
+    stream (memory: one block) and give the bytes of one write_points of every point.
+    Written to a temporary file and renamed. Raises PuupError when no part has points.
     """
     t0 = time.perf_counter()
     output = Path(output)
@@ -933,21 +933,17 @@ def merge_parts(parts: list[Path], output: Path, *, force: bool = False) -> Merg
     if not full:
         raise PuupError("no chunk produced any points; nothing to write")
     fmt, suffix = point_format(output), output.suffix.lower()
-    streamed = True
     if fmt == "ply":
         total = _merge_ply(full, output)
     elif fmt == "las":
         total = _merge_las(full, output)
     elif fmt == "xyz":
         total = _merge_text(full, output, pts=suffix == ".pts")
+    elif fmt == "pcd":
+        total = _merge_pcd(full, output)
     else:
-        streamed = False
-        clouds = [read_points(p) for p in full]
-        points = np.concatenate([c.points for c in clouds])
-        attributes = {k: np.concatenate([c.attributes[k] for c in clouds]) for k in clouds[0].attributes}
-        write_points(output, points, attributes=attributes, force=True)
-        total = len(points)
-    return MergeStats(output, total, time.perf_counter() - t0, streamed)
+        raise PuupError(f"internal: no merge for {fmt} output")
+    return MergeStats(output, total, time.perf_counter() - t0)
 
 
 def _copy_from(file, source: Path, offset: int) -> None:
@@ -994,6 +990,52 @@ def _merge_text(parts: list[Path], output: Path, *, pts: bool) -> int:
             file.write(f"{total}\n".encode("ascii"))
         for part, offset in zip(parts, offsets):
             _copy_from(file, part, offset)
+    return total
+
+
+def _ply_part_blocks(part: Path) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """(points, attributes) of a PLY part written by write_points (`ply_writer`'s layout),
+    CHUNK_READ_POINTS at a time."""
+    layout = _ply_vertex_layout(part)
+    if layout is None:
+        raise PuupError(f"internal: part {part} is not a binary PLY of write_points")
+    _, _, dtype, offset, count = layout
+    for rows in read_blocks(part, dtype, count, offset=offset):
+        attributes = {}
+        if "nx" in dtype.names:
+            attributes["normals"] = np.stack([rows[n] for n in ("nx", "ny", "nz")], axis=1)
+        if "red" in dtype.names:
+            attributes["colors"] = np.stack([rows[n] for n in ("red", "green", "blue")], axis=1)
+        if "intensity" in dtype.names:
+            attributes["intensity"] = np.asarray(rows["intensity"])
+        yield np.stack([rows[a] for a in "xyz"], axis=1), attributes
+
+
+def _merge_pcd(parts: list[Path], output: Path) -> int:
+    """PCD from PLY parts in two streaming passes: the coordinates' extent and float32
+    error over every part (`pcd_coordinate_type` of the whole output), then the header and
+    each block's records: the bytes of one write_points of all the points."""
+    from puup.io.pcd import float32_error, pcd_coordinate_type_for, pcd_fields, pcd_header
+
+    lo, hi, error, total = np.full(3, np.inf), np.full(3, -np.inf), 0.0, 0
+    for part in parts:
+        for points, _ in _ply_part_blocks(part):
+            lo, hi = np.minimum(lo, points.min(axis=0)), np.maximum(hi, points.max(axis=0))
+            error = max(error, float32_error(points))
+            total += len(points)
+    coord = pcd_coordinate_type_for(float((hi - lo).max()) if total > 1 else 0.0, error)
+    with atomic_output(output) as file:
+        header_written = False
+        for part in parts:
+            for points, attributes in _ply_part_blocks(part):
+                fields = pcd_fields(points, attributes, coord)
+                if not header_written:
+                    file.write(pcd_header(fields, total).encode("ascii"))
+                    header_written = True
+                table = np.empty(len(points), dtype=[(name, code) for name, code, _ in fields])
+                for name, _, values in fields:
+                    table[name] = values
+                file.write(table.tobytes())
     return total
 
 
@@ -1184,7 +1226,6 @@ class ChunkedResult:
     chunks_s: float
     write_s: float
     merge_s: float
-    merge_streamed: bool
     seconds: float
     engine: str
     worker_peak_rss_mib: dict[str, float] = field(default_factory=dict)
@@ -1315,7 +1356,7 @@ def upsample_file_chunked(
         output=merged.path, input_points=index.n_points, output_points=merged.n_points, dropped_nonfinite=index.n_dropped,
         chunks=len(specs), resumed_chunks=len(finished), chunk_size=index.grid.size, buffer=float(buffer),
         axes=axes_name, axes_reason=index.axes_reason, grid_shape=index.grid.shape, index_s=index_s, chunks_s=chunks_s,
-        write_s=write_s, merge_s=merged.seconds, merge_streamed=merged.streamed, seconds=time.perf_counter() - t0,
+        write_s=write_s, merge_s=merged.seconds, seconds=time.perf_counter() - t0,
         engine="in-process" if workers is None and scheduler is None else (f"LocalCluster({workers})" if workers else scheduler),
         worker_peak_rss_mib=peaks, notes=notes, inference_engine=options.engine,
     )  # fmt: skip

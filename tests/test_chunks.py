@@ -574,9 +574,11 @@ def test_seam_spacing_hand_case():
 # ------------------------------------------------------------------ merge
 
 
-@pytest.mark.parametrize("suffix", [".ply", ".las", ".laz", ".xyz", ".pts", ".pcd"])
+@pytest.mark.parametrize("suffix", [".ply", ".las", ".laz", ".xyz", ".pts", ".pcd", "local.pcd"])
 def test_merge_equals_one_write(tmp_path, suffix):
     points = terrain(900, 4)
+    if suffix == "local.pcd":  # coordinates float32 keeps: PCD's F 4 (the georeferenced terrain needs F 8)
+        points, suffix = points - points.min(axis=0), ".pcd"
     attributes = colours(len(points))
     source = read_points(write_points(tmp_path / "src.las", points, attributes=attributes)).source
     part_suffix = chunks.part_suffix(Path("x" + suffix))
@@ -590,12 +592,29 @@ def test_merge_equals_one_write(tmp_path, suffix):
         parts.append(part)
     merged = chunks.merge_parts(parts, tmp_path / f"merged{suffix}")
     whole = write_points(tmp_path / f"whole{suffix}", points, attributes=attributes, source=source)
-    assert merged.n_points == 900 and merged.streamed == (suffix != ".pcd")
-    if suffix in (".ply", ".xyz", ".pts", ".las"):
+    assert merged.n_points == 900
+    if suffix != ".laz":  # LAZ: the same points, compressed in other chunks
         assert merged.path.read_bytes() == whole.read_bytes()
     a, b = read_points(merged.path), read_points(whole)
     assert np.array_equal(a.points, b.points) and sorted(a.attributes) == sorted(b.attributes)
     assert a.source == b.source
+
+
+def test_pcd_merge_streams(tmp_path, monkeypatch):
+    # the output's PCD coordinate type is decided over every part, yet no part is read whole
+    from puup.io.pcd import pcd_coordinate_type
+
+    points = terrain(3000, 6) - [500_000.0, 4_000_000.0, 0.0]
+    points[2000:] += [10_000.0, 0.0, 0.0]  # alone, the last part needs F 8 (far from 0 for its extent); the whole, F 4
+    assert pcd_coordinate_type(points[2000:]) == "<f8" and pcd_coordinate_type(points) == "<f4"
+    parts = []
+    for i in range(3):
+        parts.append(write_points(tmp_path / f"p{i}.ply", points[i * 1000 : (i + 1) * 1000], attributes=colours(1000)))
+    monkeypatch.setattr(chunks, "read_points", None)  # the merge may not read parts whole
+    monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", 128)
+    merged = chunks.merge_parts(parts, tmp_path / "m.pcd")
+    whole = write_points(tmp_path / "w.pcd", points, attributes={k: np.concatenate([v] * 3) for k, v in colours(1000).items()})
+    assert b"SIZE 4 4 4" in merged.path.read_bytes()[:300] and merged.path.read_bytes() == whole.read_bytes()
 
 
 def test_merge_refuses_when_no_part_has_points(tmp_path):

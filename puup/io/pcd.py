@@ -347,8 +347,42 @@ def pcd_coordinate_type(points: np.ndarray) -> str:
     """'<f4' when float32 keeps the coordinates within PCD_FLOAT32_TOLERANCE of the cloud's
     extent (what PCL and open3d's legacy reader expect), else '<f8' (georeferenced data)."""
     extent = float(np.ptp(points, axis=0).max()) if len(points) > 1 else 0.0
-    error = float(np.abs(points.astype(np.float32).astype(np.float64) - points).max())
+    return pcd_coordinate_type_for(extent, float32_error(points))
+
+
+def float32_error(points: np.ndarray) -> float:
+    """The largest change float32 makes to any coordinate of ``points``."""
+    return float(np.abs(points.astype(np.float32).astype(np.float64) - points).max())
+
+
+def pcd_coordinate_type_for(extent: float, error: float) -> str:
+    """`pcd_coordinate_type` from the cloud's largest extent and `float32_error` (a cloud
+    written in pieces: both are maxima over the pieces)."""
     return "<f4" if error <= PCD_FLOAT32_TOLERANCE * max(extent, np.finfo(np.float64).tiny) else "<f8"
+
+
+def pcd_fields(points: np.ndarray, attributes: dict[str, np.ndarray], coord: str) -> list:
+    """The [(name, dtype code, values)] records `pcd_writer` writes, coordinates as ``coord``."""
+    fields = [("x", coord, points[:, 0]), ("y", coord, points[:, 1]), ("z", coord, points[:, 2])]
+    if "normals" in attributes:
+        fields += [(n, "<f4", attributes["normals"][:, i]) for i, n in enumerate(("normal_x", "normal_y", "normal_z"))]
+    if "colors" in attributes:
+        fields.append(("rgb", "<u4", pack_rgb(attributes["colors"])))
+    if "intensity" in attributes:
+        fields.append(("intensity", "<f4", attributes["intensity"]))
+    return fields
+
+
+def pcd_header(fields: list, n: int) -> str:
+    """The header of a DATA binary PCD of ``n`` points with these `pcd_fields`."""
+    return (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+        f"FIELDS {' '.join(name for name, _, _ in fields)}\n"
+        f"SIZE {' '.join(code[-1] for _, code, _ in fields)}\n"
+        f"TYPE {' '.join(code[1].upper() for _, code, _ in fields)}\n"
+        f"COUNT {' '.join('1' for _ in fields)}\n"
+        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
+    )
 
 
 def pcd_writer(
@@ -357,21 +391,5 @@ def pcd_writer(
     """Writer of a DATA binary PCD: x y z as `pcd_coordinate_type`, then normal_x normal_y
     normal_z F 4, rgb U 4 (packed, alpha 255) and intensity F 4 for the attributes given
     (``path``, ``source`` unused)."""
-    coord = pcd_coordinate_type(points)
-    fields = [("x", coord, points[:, 0]), ("y", coord, points[:, 1]), ("z", coord, points[:, 2])]
-    if "normals" in attributes:
-        fields += [(n, "<f4", attributes["normals"][:, i]) for i, n in enumerate(("normal_x", "normal_y", "normal_z"))]
-    if "colors" in attributes:
-        fields.append(("rgb", "<u4", pack_rgb(attributes["colors"])))
-    if "intensity" in attributes:
-        fields.append(("intensity", "<f4", attributes["intensity"]))
-    n = len(points)
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
-        f"FIELDS {' '.join(name for name, _, _ in fields)}\n"
-        f"SIZE {' '.join(code[-1] for _, code, _ in fields)}\n"
-        f"TYPE {' '.join(code[1].upper() for _, code, _ in fields)}\n"
-        f"COUNT {' '.join('1' for _ in fields)}\n"
-        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
-    )
-    return binary_table_writer(header, fields, n)
+    fields = pcd_fields(points, attributes, pcd_coordinate_type(points))
+    return binary_table_writer(pcd_header(fields, len(points)), fields, len(points))

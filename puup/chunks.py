@@ -3,11 +3,10 @@
 The flow, for a cloud of any size:
 
 1. `build_index`: one streaming read of the input (LAS/LAZ through laspy's chunk iterator,
-   binary PLY by block reads, XYZ/TXT/PTS and PCD through `puup.io.stream`; the rest is
-   read whole once, see below) into a staging table, then two passes over it that sort the
-   points by grid cell into ``index.npy`` (a structured table: x y z float64 and the
-   attributes) with the row offsets of every cell. Peak memory: one block of
-   ``CHUNK_READ_POINTS`` rows.
+   XYZ/TXT/PTS, PCD and PLY through `puup.io.stream`; the rest is read whole once, see
+   below) into a staging table, then two passes over it that sort the points by grid
+   cell into ``index.npy`` (a structured table: x y z float64 and the attributes) with
+   the row offsets of every cell. Peak memory: one block of ``CHUNK_READ_POINTS`` rows.
 2. `plan_chunks`: one chunk per non-empty cell. The grid is in the scan's own units
    (metres for a georeferenced scan), aligned to multiples of the chunk size, over XY for
    LiDAR-like clouds (LAS/LAZ input, or a z extent at most CHUNK_FLAT_RATIO of the larger
@@ -38,8 +37,10 @@ chunk its point count and sha256). A rerun with the same arguments skips the fin
 chunks; an input changed since, or other arguments, is an error. The folder is removed
 once the output is written.
 
-Memory limits that remain: ASCII PLY, PLY with float colours and PCD binary_compressed
-(one LZF stream) are read whole once while the index is built; PCD output is assembled in memory.
+Memory limits that remain: PCD binary_compressed (one LZF stream), binary PLY with list
+properties in or before the vertex element (a mesh with its faces first, say) and PLY
+with a header longer than PLY_HEADER_LIMIT are read whole once while the index is built;
+PCD output is assembled in memory.
 """
 
 from __future__ import annotations
@@ -487,94 +488,6 @@ def _las_colour_shift(peak: int) -> int:
     return 8 if peak > 255 else 0
 
 
-def _ply_vertex_layout(path: Path) -> tuple[str, list[str], np.dtype, int, int] | None:
-    """(format line, vertex element header lines, record dtype, byte offset, count) of a
-    binary PLY whose vertex element can be memory-mapped, or None: ASCII, list properties
-    in or before the vertex element, float colours (read_points scales those by the
-    file's maximum), a truncated body, or anything it does not understand."""
-    types = {
-        "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-        "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-        "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-    }  # fmt: skip
-    with open(path, "rb") as file:
-        head = file.read(1 << 16)
-    end = head.find(b"end_header")
-    newline = head.find(b"\n", end)
-    if not head.startswith(b"ply") or end < 0 or newline < 0:
-        return None
-    lines = head[:newline].decode("ascii", errors="replace").splitlines()
-    order, format_line = None, ""
-    elements: list[tuple[str, int, list[str], list[tuple[str, str]], bool]] = []
-    for line in lines[1:]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info", "end_header"):
-            continue
-        if words[0] == "format" and len(words) == 3:
-            order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(words[1])
-            format_line = line.strip()
-        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
-            elements.append((words[1], int(words[2]), [line.strip()], [], False))
-        elif words[0] == "property" and elements:
-            name, count, text, props, has_list = elements[-1]
-            if words[1] == "list":
-                has_list = True
-            elif len(words) == 3 and words[1] in types:
-                props.append((words[2], order + types[words[1]] if order else types[words[1]]))
-            else:
-                return None
-            text.append(line.strip())
-            elements[-1] = (name, count, text, props, has_list)
-        else:
-            return None
-    if order is None:
-        return None
-    offset = newline + 1
-    for name, count, text, props, has_list in elements:
-        if has_list:
-            return None
-        dtype = np.dtype(props)
-        if name == "vertex":
-            names = {p.lower() for p in dtype.names}
-            colour = [p for p in dtype.names if p.lower() in ("red", "green", "blue", "diffuse_red")]
-            if not {"x", "y", "z"} <= names or any(dtype[p].kind == "f" for p in colour):
-                return None
-            if path.stat().st_size < offset + count * dtype.itemsize or count == 0:
-                return None
-            return format_line, text, dtype, offset, count
-        offset += count * dtype.itemsize
-    return None
-
-
-def _stage_ply(path: Path, staging: _Staging) -> tuple[int, int]:
-    """Stream a binary PLY's vertex records into ``staging``, one block at a time; each
-    block is decoded by read_points (a small PLY of the block's records), so attributes
-    and dropped rows follow puup.io's rules. Returns (rows, rows dropped)."""
-    layout = _ply_vertex_layout(path)
-    if layout is None:
-        return _stage_whole(path, staging)
-    format_line, text, dtype, offset, count = layout
-    rows = dropped = 0
-    with tempfile.TemporaryDirectory() as tmp:
-        block_path = Path(tmp) / "block.ply"
-        for block in read_blocks(path, dtype, count, offset=offset):
-            header = ["ply", format_line, f"element vertex {len(block)}", *text[1:], "end_header", ""]
-            block_path.write_bytes("\n".join(header).encode("ascii") + np.ascontiguousarray(block).tobytes())
-            try:
-                cloud = read_points(block_path)
-            except InputError as exc:
-                if "no finite points" not in str(exc):
-                    raise InputError(str(exc).replace(str(block_path), str(path))) from None
-                dropped += len(block)
-                continue
-            staging.add(_cloud_to_table(cloud.points, cloud.attributes, _table_dtype(cloud.attributes)))
-            rows += len(cloud.points)
-            dropped += cloud.n_dropped
-    if rows == 0:
-        raise InputError(f"point file {path} has no finite points (all {count:,} have a NaN or infinite coordinate)")
-    return rows, dropped
-
-
 def _stage_blocks(blocks: Iterator, staging: _Staging) -> tuple[int, int]:
     """Stage the blocks of `puup.io.stream.stream_points`; returns (rows, rows dropped)."""
     rows = dropped = 0
@@ -588,8 +501,9 @@ def _stage_blocks(blocks: Iterator, staging: _Staging) -> tuple[int, int]:
 
 
 def _stage_whole(path: Path, staging: _Staging) -> tuple[int, int]:
-    """Inputs without a streaming reader (PCD binary_compressed, and the PLY that `_stage_ply`
-    leaves): read_points once (memory then depends on the input)."""
+    """Inputs without a streaming reader (PCD binary_compressed; binary PLY with list
+    properties in or before the vertex element; PLY whose header is longer than
+    PLY_HEADER_LIMIT): read_points once (memory then depends on the input)."""
     cloud = read_points(path)
     staging.add(_cloud_to_table(cloud.points, cloud.attributes, _table_dtype(cloud.attributes)))
     return len(cloud.points), cloud.n_dropped
@@ -621,8 +535,6 @@ def build_index(
     try:
         if fmt == "las":
             _, source = _stage_las(path, staging)
-        elif fmt == "ply":
-            _, dropped = _stage_ply(path, staging)
         elif (blocks := stream_points(path, work_dir)) is not None:
             _, dropped = _stage_blocks(blocks, staging)
         else:

@@ -16,7 +16,7 @@ import pytest
 from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
-from io_files import pcd_bytes
+from io_files import QUADS, pcd_bytes, ply_bytes
 from puup import chunks, defaults
 from puup.chunks import Grid, UpsampleOptions
 from puup.cli import app
@@ -257,8 +257,8 @@ def _index_files(work: Path) -> dict:
 
 
 def _forbid_whole_reads(monkeypatch, src: Path) -> None:
-    """Make every whole-file read of ``src`` (read_points, the text and PCD readers' bytes) fail."""
-    from puup.io import pcd, text
+    """Make every whole-file read of ``src`` (read_points, the text, PCD and PLY readers' bytes) fail."""
+    from puup.io import pcd, ply, text
 
     def guard(real):
         def read(path, *args):
@@ -270,6 +270,7 @@ def _forbid_whole_reads(monkeypatch, src: Path) -> None:
     monkeypatch.setattr(chunks, "read_points", guard(chunks.read_points))
     monkeypatch.setattr(text, "read_point_bytes", guard(text.read_point_bytes))
     monkeypatch.setattr(pcd, "read_point_bytes", guard(pcd.read_point_bytes))
+    monkeypatch.setattr(ply, "read_point_bytes", guard(ply.read_point_bytes))
 
 
 def _build_both_ways(tmp_path: Path, src: Path, monkeypatch) -> tuple[dict, dict]:
@@ -333,6 +334,179 @@ def test_compressed_pcd_is_read_whole(tmp_path, monkeypatch):
     assert chunks.build_index(src, work, chunk_size=20.0).n_points == 200
 
 
+def _ply_case(name: str) -> bytes:
+    """A PLY file of the streaming cases: 300 terrain points, in the encoding the name starts with."""
+    xyz = terrain(300, 14)
+    rng = np.random.default_rng(15)
+    fmt = {"ascii": "ascii", "little": "binary_little_endian", "big": "binary_big_endian"}[name.split("_")[0]]
+    kind = name.split("_", 1)[1]
+    props = [("double", "x"), ("double", "y"), ("double", "z")]
+    columns = [xyz[:, 0], xyz[:, 1], xyz[:, 2]]
+    faces, faces_first = None, False
+    if kind in ("xyz", "faces_before", "faces_after", "crlf", "blank_lines", "lists"):
+        props += [("uchar", "red"), ("uchar", "green"), ("uchar", "blue"), ("float", "intensity")]
+        columns += [*rng.integers(0, 256, (3, 300)), rng.uniform(0, 900, 300).astype(np.float32)]
+        faces, faces_first = (QUADS * 3, kind != "faces_after") if kind != "xyz" else (None, False)
+    if kind in ("normals", "non_finite"):
+        normals = _normals(300, 16).astype(np.float32)
+        props += [("float", "nx"), ("float", "ny"), ("float", "nz")]
+        columns += list(normals.T)
+    if kind in ("float_late", "lists_float_late", "non_finite"):  # float colours in 0..1, but red 37 in row 296
+        # (the last block of 7): read as 0..255 throughout
+        props += [("float", "red"), ("float", "green"), ("float", "blue")]
+        for i in range(3):
+            values = rng.uniform(0, 1, 300).astype(np.float32)
+            values[296] = 37.0 if i == 0 else 1.0
+            columns.append(values)
+    if kind in ("float_early", "float_peak_one"):  # red > 1 only in the first block; or exactly 1.0 at most
+        props += [("float", "red"), ("float", "green"), ("float", "blue")]
+        columns += [rng.uniform(0, 1, 300).astype(np.float32) for _ in range(3)]
+        columns[-3][2] = 200.0 if kind == "float_early" else 1.0
+    if kind in ("non_finite",):  # dropped, and counted; rows 70..76 are a whole block of 7
+        columns[0] = columns[0].copy()
+        columns[0][[3, *range(70, 77), 299]] = np.nan
+        columns[1][150] = np.inf
+    rows = [tuple(row) for row in zip(*columns)]
+    if kind.startswith("lists"):  # a list property between x and y, and faces first
+        props.insert(1, ("list uchar float", "texcoords"))
+        rows = [(r[0], [0.25] * (i % 3), *r[1:]) for i, r in enumerate(rows)]
+        faces, faces_first = QUADS * 3, True
+    data = ply_bytes(fmt, props, rows, faces=faces, faces_first=faces_first)
+    if kind == "crlf":
+        data = data.replace(b"\n", b"\r\n")
+    if kind == "blank_lines":  # blank lines between vertex lines: not counted as vertices
+        head, body = data.split(b"end_header\n")
+        lines = body.splitlines(keepends=True)
+        for at in (len(QUADS) * 3 + 5, len(QUADS) * 3 + 100, len(QUADS) * 3 + 101):
+            lines.insert(at, b"\n" if at % 2 else b"  \t \n")
+        data = head + b"end_header\n" + b"".join(lines)
+    return data
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["ascii_xyz", "ascii_normals", "ascii_faces_before", "ascii_faces_after", "ascii_crlf", "ascii_blank_lines",
+     "ascii_lists", "ascii_float_late", "ascii_float_early", "ascii_float_peak_one", "ascii_lists_float_late",
+     "ascii_non_finite", "little_xyz", "little_faces_after", "little_float_late", "little_non_finite",
+     "big_normals", "big_float_late", "big_float_early"],
+)  # fmt: skip
+def test_streamed_ply_index_is_the_whole_read_index(tmp_path, monkeypatch, case):
+    src = tmp_path / "a.ply"
+    src.write_bytes(_ply_case(case))
+    whole, streamed = _build_both_ways(tmp_path, src, monkeypatch)
+    assert streamed == whole
+    want = read_points(src)
+    assert whole["meta"]["n_points"] == len(want.points) and whole["meta"]["n_dropped"] == want.n_dropped
+    assert sorted(whole["meta"]["attributes"]) == sorted(want.attributes)
+    colors = want.attributes.get("colors")
+    if case.endswith("float_late"):  # red's 37 in row 296 makes all of red 0..255; green and blue stay 0..1
+        assert colors[:, 0].max() == 37 and np.sort(colors[:, 0])[-2] <= 1 and colors[:, 1].max() > 200
+    if case.endswith("float_early"):  # one red of 200 in the first block: the blocks after it are 0..255 too
+        assert colors[:, 0].max() == 200 and np.sort(colors[:, 0])[-2] <= 1
+    if case.endswith("non_finite"):
+        assert want.n_dropped == 10
+
+
+@pytest.mark.parametrize("case", ["binary_faces_first", "binary_vertex_list", "long_header"])
+def test_ply_that_streaming_leaves_is_read_whole(tmp_path, monkeypatch, case):
+    xyz = terrain(200, 17)
+    props = [("double", "x"), ("double", "y"), ("double", "z")]
+    rows = [tuple(p) for p in xyz]
+    if case == "binary_vertex_list":
+        props.append(("list uchar float", "texcoords"))
+        rows = [(*r, [0.5]) for r in rows]
+    data = ply_bytes("binary_little_endian", props, rows, faces=QUADS, faces_first=case != "binary_vertex_list")
+    if case == "long_header":  # comments past PLY_HEADER_LIMIT bytes, in an ascii file
+        from puup.io.ply import PLY_HEADER_LIMIT
+
+        data = ply_bytes("ascii", props, rows)
+        data = data.replace(b"comment", b"comment " + b"x" * PLY_HEADER_LIMIT + b"\ncomment", 1)
+    src = tmp_path / "a.ply"
+    src.write_bytes(data)
+    assert chunks.stream_points(src, tmp_path) is None
+    monkeypatch.setattr(defaults, "CHUNK_READ_POINTS", SMALL_BLOCK)
+    work = tmp_path / "w"
+    work.mkdir()
+    assert chunks.build_index(src, work, chunk_size=20.0).n_points == 200
+
+
+def _ply_ascii(
+    rows: list[str], *, count: int | None = None, names: str = "x y z", faces: int = 0, lists: bool = False
+) -> tuple[bytes, int]:
+    """(an ascii PLY of the vertex ``rows`` (lines), declaring ``count`` vertices [default: as many
+    as rows] of double properties ``names`` (a list property second with ``lists``) after
+    ``faces`` triangles, the file line number of rows[0])."""
+    head = ["ply", "format ascii 1.0", "comment streamed"]
+    if faces:
+        head += [f"element face {faces}", "property list uchar int vertex_indices"]
+    head += [f"element vertex {len(rows) if count is None else count}"]
+    head += [f"property double {name}" for name in names.split()]
+    if lists:
+        head.insert(len(head) - len(names.split()) + 1, "property list uchar float uv")
+    head.append("end_header")
+    text = "\n".join(head) + "\n" + "3 0 1 2\n" * faces + "".join(rows)
+    return text.encode(), len(head) + faces + 1
+
+
+def _ply_bad_files() -> dict[str, tuple[bytes, int | None]]:
+    """(file, the line the error names) of the PLY error cases; 40 vertex lines unless said."""
+    rows = _rows_text(terrain(40, 18)).splitlines(keepends=True)
+    lists = [r.split(" ", 1)[0] + f" {i % 3}" + " 0.5" * (i % 3) + " " + r.split(" ", 1)[1] for i, r in enumerate(rows)]
+    colours = [r.rstrip() + f" 0.{i} 0.5 1\n" for i, r in enumerate(rows)]
+
+    def at(i: int, line: str, base=rows) -> list[str]:  # ``line`` instead of row i (0-based)
+        return base[:i] + [line] + base[i + 1 :]
+
+    def line_of(i: int, case: tuple[bytes, int]) -> tuple[bytes, int]:
+        return case[0], case[1] + i
+
+    xyz = terrain(40, 19)
+    doubles = [("double", "x"), ("double", "y"), ("double", "z")]
+    floats = doubles + [("float", "red"), ("float", "green"), ("float", "blue")]
+    binary = ply_bytes("binary_little_endian", doubles, [tuple(p) for p in xyz])
+    camera = b"ply\nformat binary_little_endian 1.0\nelement camera 3\nproperty double fx\nelement vertex 1\n"
+    nan_rows = [(np.nan, 1.0, 2.0, 0.5, 0.5, 0.5)] * 40
+    return {
+        "ply_bad_token_block_3": line_of(17, _ply_ascii(at(17, "1 2 x3\n"))),
+        "ply_bad_token_after_faces": line_of(30, _ply_ascii(at(30, "1 2 3e\n"), faces=11)),
+        "ply_columns_change_block_3": line_of(16, _ply_ascii(at(16, "1 2 3 4\n"))),
+        "ply_cr_inside_a_line": line_of(22, _ply_ascii(at(22, "1 2 3\r4 5 6\n"))),  # numpy: two lines; the scan: 6 values
+        "ply_cr_numpy_only_refuses": (_ply_ascii(at(22, "1 2\r3\n"))[0], None),  # numpy: two lines; the scan: 3 values
+        "ply_numpy_only_refuses": (_ply_ascii(at(25, "1 2 1_000\n"))[0], None),  # float() reads it, numpy does not
+        "ply_truncated": (_ply_ascii(rows[:33], count=40)[0], None),
+        "ply_truncated_after_faces": (_ply_ascii(rows[:20], count=40, faces=30)[0], None),
+        "ply_truncated_and_bad_token": (_ply_ascii(at(3, "1 x 3\n")[:33], count=40)[0], None),  # the count first
+        "ply_blank_lines_short": (_ply_ascii(rows[:37] + ["\n"] * 3, count=40)[0], None),
+        "ply_wrong_value_count": _ply_ascii(rows, names="x y z a"),
+        "ply_wrong_value_count_then_bad_token": line_of(30, _ply_ascii(at(30, "1 2 zz\n"), names="x y z a")),
+        "ply_float_colours_bad_token": line_of(36, _ply_ascii(at(36, "1 2 3 0.5 x 0.5\n", colours), names="x y z red green blue")),
+        "ply_float_colours_truncated": (_ply_ascii(colours[:39], count=40, names="x y z red green blue", faces=2)[0], None),
+        "ply_lists_bad_row": line_of(26, _ply_ascii(at(26, "1 5 0.5 2 3\n", lists), lists=True)),
+        "ply_lists_truncated_and_bad_row": (_ply_ascii(at(2, "1 x\n", lists)[:30], count=40, lists=True)[0], None),
+        # a carriage return splits a row for the walk (splitlines), not for the line count
+        "ply_lists_cr_splits_a_row": line_of(20, _ply_ascii(at(20, "1 0 2\r3\n", lists), lists=True)),
+        "ply_lists_cr_leaves_too_few_lines": (_ply_ascii(lists[:38] + [lists[38].rstrip() + "\r" + lists[39]], lists=True, count=40)[0], None),
+        "ply_all_non_finite": (_ply_ascii(["nan 1 2\n"] * 30, faces=3)[0], None),
+        "ply_no_vertices": (_ply_ascii([], faces=3)[0], None),
+        "ply_no_xyz": (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n", None),
+        "ply_no_end_header": (b"ply\nformat ascii 1.0\nelement vertex 1\n" + b"property float x\n" * 50, None),
+        "ply_not_ply": (b"PLY?\nformat ascii 1.0\nend_header\n" + b"1 2 3\n" * 50, None),
+        "ply_blank": (b"  \n\t\n" * 20, None),
+        "ply_binary_truncated": (binary[:-100], None),
+        "ply_binary_truncated_before_vertices": (camera + b"property double x\nproperty double y\nproperty double z\nend_header\n" + b"\0" * 20, None),
+        "ply_binary_no_vertices": (ply_bytes("binary_little_endian", doubles, []), None),
+        "ply_binary_all_non_finite": (ply_bytes("binary_big_endian", floats, nan_rows), None),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(_ply_bad_files()))
+def test_streamed_ply_errors_are_read_points_errors(tmp_path, monkeypatch, case):
+    data, line = _ply_bad_files()[case]
+    message = _assert_streamed_error(tmp_path, monkeypatch, "a.ply", data)
+    if line:  # the line number counts the header, the items before and the blocks before
+        assert f" line {line}" in message
+
+
 def _bad_files() -> dict[str, tuple[str, bytes]]:
     rows = _rows_text(terrain(40, 11)).splitlines(keepends=True)
 
@@ -367,6 +541,16 @@ def _bad_files() -> dict[str, tuple[str, bytes]]:
 @pytest.mark.parametrize("case", list(_bad_files()))
 def test_streamed_errors_are_read_points_errors(tmp_path, monkeypatch, case):
     name, data = _bad_files()[case]
+    message = _assert_streamed_error(tmp_path, monkeypatch, name, data)
+    lines = {"bad_token_block_3": 17, "columns_change_block_3": 16, "wider_from_block_3": 15, "pcd_bad_token_block_2": 22}
+    line = lines.get(case)
+    if line:  # the line number counts the lines of the blocks before
+        assert f" line {line}" in message
+
+
+def _assert_streamed_error(tmp_path: Path, monkeypatch, name: str, data: bytes) -> str:
+    """build_index of ``data``, streamed in SMALL_BLOCK blocks, raises read_points' InputError
+    and leaves nothing in its work folder; returns the message."""
     src = tmp_path / name
     src.write_bytes(data)
     with pytest.raises(InputError) as whole:
@@ -378,20 +562,37 @@ def test_streamed_errors_are_read_points_errors(tmp_path, monkeypatch, case):
     with pytest.raises(InputError) as streamed:
         chunks.build_index(src, work, chunk_size=20.0)
     assert str(streamed.value) == str(whole.value)
-    lines = {"bad_token_block_3": 17, "columns_change_block_3": 16, "wider_from_block_3": 15, "pcd_bad_token_block_2": 22}
-    line = lines.get(case)
-    if line:  # the line number counts the lines of the blocks before
-        assert f" line {line}" in str(streamed.value)
     assert list(work.iterdir()) == []
+    return str(streamed.value)
 
 
-def test_streaming_bounds_the_memory(tmp_path, monkeypatch):
+def _memory_case(kind: str, n: int) -> tuple[str, bytes]:
+    """(file name, bytes) of ``n`` points for the memory test."""
+    xyz = terrain(n, 13)
+    rgb = np.random.default_rng(1).integers(0, 256, (n, 3))
+    if kind == "xyz":
+        return "a.xyz", _rows_text(np.column_stack([xyz, rgb])).encode()
+    doubles = [("double", "x"), ("double", "y"), ("double", "z")]
+    if kind == "ply_ascii":
+        uchars = doubles + [("uchar", c) for c in ("red", "green", "blue")]
+        return "a.ply", ply_bytes("ascii", uchars, np.column_stack([xyz, rgb]).tolist())
+    floats = doubles + [("float", c) for c in ("red", "green", "blue")]
+    rows = np.column_stack([xyz, rgb / 255]).tolist()
+    if kind == "ply_ascii_float":
+        return "a.ply", ply_bytes("ascii", floats, rows)
+    normals = [("float", "nx"), ("float", "ny"), ("float", "nz")]
+    return "a.ply", ply_bytes("binary_big_endian", floats + normals, np.column_stack([rows, _normals(n, 2)]).tolist())
+
+
+@pytest.mark.parametrize("kind", ["xyz", "ply_ascii", "ply_ascii_float", "ply_binary_float"])
+def test_streaming_bounds_the_memory(tmp_path, monkeypatch, kind):
     """Peak Python allocations while streaming do not grow with the file (the whole read's do)."""
     import tracemalloc
 
     def peak_bytes(n: int, stream: bool) -> int:
-        src = tmp_path / f"a{n}.xyz"
-        src.write_text(_rows_text(np.column_stack([terrain(n, 13), np.random.default_rng(1).integers(0, 256, (n, 3))])))
+        name, data = _memory_case(kind, n)
+        src = tmp_path / f"{n}{name}"
+        src.write_bytes(data)
         work = tmp_path / f"w{n}{stream}"
         work.mkdir()
         with monkeypatch.context() as m:

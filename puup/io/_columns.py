@@ -66,6 +66,11 @@ def empty_file_error(path: Path) -> InputError:
     return InputError(f"point file {path} is empty; give a file with points")
 
 
+def no_points_error(path: Path) -> InputError:
+    """The error for a point file that declares or holds no points."""
+    return InputError(f"point file {path} has no points; give a file with points")
+
+
 def no_finite_points_error(path: Path, n: int) -> InputError:
     """The error for a point file whose ``n`` rows all have a NaN or infinite coordinate."""
     return InputError(f"point file {path} has no finite points (all {n:,} have a NaN or infinite coordinate)")
@@ -82,7 +87,7 @@ def finish_cloud(
     lower = {name.lower(): value for name, value in columns.items()}
     points = np.stack([np.asarray(lower[axis][0], dtype=np.float64) for axis in "xyz"], axis=1)
     if len(points) == 0:
-        raise InputError(f"point file {path} has no points; give a file with points")
+        raise no_points_error(path)
     attributes: dict[str, np.ndarray] = {}
     for names in NORMAL_NAMES:
         if all(name in lower for name in names):

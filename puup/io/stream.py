@@ -13,12 +13,23 @@ CHUNK_READ_POINTS lines or records, whatever the file's size.
 - PCD DATA ascii: the same two passes (float colour fields are scaled by the whole file's
   peak, as `to_uint8` does); DATA binary: the records, `read_blocks` at a time (with a
   first pass for the peaks only when there are float colour fields).
-- PCD DATA binary_compressed (one LZF stream) and other formats: `stream_points` returns
-  None; `puup.chunks` reads those whole (LAS/LAZ and binary PLY have readers there).
+- PLY ascii: the lines of the elements before the vertex element are skipped (one line
+  per item), then the vertex lines are parsed in blocks as `ply.read_ply` parses them
+  (`parse_text_table`, or `ply.walk_ply_ascii_rows` when the vertex element has list
+  properties), with their file line numbers. PLY binary: the vertex records, `read_blocks`
+  at a time. Float red/green/blue are scaled by the whole file's peak: binary records are
+  read twice (peaks, then blocks), ascii vertices are parsed once into a file of their
+  numbers in ``scratch`` while the peaks are taken, and that file is read back.
+- Read whole instead (`stream_points` returns None, `puup.chunks` reads them through
+  read_points): PCD DATA binary_compressed (one LZF stream); binary PLY with list
+  properties in or before the vertex element (rows of no fixed size, walked one by one by
+  `read_points`); PLY whose header runs past PLY_HEADER_LIMIT bytes; other formats (LAS/LAZ
+  has its reader in `puup.chunks`).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import tempfile
 from collections.abc import Callable, Iterator
@@ -33,18 +44,24 @@ from puup.errors import InputError, PuupError
 from puup.io import point_format
 from puup.io._columns import (
     COLOR_NAMES, Columns, PointCloud, color_peak, empty_file_error, finish_cloud, no_finite_points_error,
+    no_points_error,
 )  # fmt: skip
 from puup.io.pcd import (
     PCD_COMMENTS, PCD_MAX_HEADER_LINES, PcdHeader, check_pcd_ascii_table, check_pcd_binary_size,
     parse_pcd_header, pcd_record_columns, pcd_table_columns,
+)  # fmt: skip
+from puup.io.ply import (
+    PLY_HEADER_LIMIT, PlyElement, PlyHeader, check_ply_ascii_lines, check_ply_ascii_table, check_ply_binary_size,
+    find_ply_vertex, has_list_properties, parse_ply_header, ply_binary_vertex_offset, ply_record_columns,
+    ply_record_dtype, ply_scalar_properties, ply_table_columns, walk_ply_ascii_rows,
 )  # fmt: skip
 from puup.io.text import (
     TEXT_COMMENTS, ExtraColumnFacts, TextParseError, check_text_table, count_lines, decode_text,
     extra_column_facts, find_first_line, parse_text_table, scan_text_lines, text_layout,
 )  # fmt: skip
 
-# Bytes read at a time when looking for anything but whitespace.
-_BLANK_SCAN_BYTES = 1 << 20
+# Bytes read at a time when scanning a file for anything but whitespace, or for newlines.
+_SCAN_BYTES = 1 << 20
 # Colour channel names finish_cloud looks for (lower case).
 _COLOR_CHANNELS = frozenset(name for names in COLOR_NAMES for name in names)
 
@@ -68,21 +85,23 @@ def read_blocks(
 
 
 def stream_points(path: str | Path, scratch: str | Path) -> Iterator[PointCloud] | None:
-    """The blocks of `read_points(path)` for XYZ/TXT/PTS and PCD (DATA ascii or binary), or
-    None for the files read whole (PCD binary_compressed, other formats).
+    """The blocks of `read_points(path)` for XYZ/TXT/PTS, PCD (DATA ascii or binary) and PLY,
+    or None for the files read whole (see the module docstring).
 
-    scratch: an existing folder for the parsed numbers of a text file or PCD ascii body
-    (8 bytes per value, removed when the blocks are done). Each block: ``points`` (n, 3) float64 finite,
+    scratch: an existing folder for the parsed numbers of a text file, a PCD ascii body or
+    the ascii vertices of a PLY with float colours (8 bytes per value, removed when the
+    blocks are done). Each block: ``points`` (n, 3) float64 finite,
     the attributes read_points gives, ``n_dropped``; a block whose rows all have a
     non-finite coordinate comes back with no points and no attributes. Raises read_points'
-    InputError for a bad file (a PCD header's at once, others while iterating).
+    InputError for a bad file (a PCD or PLY header's, and a binary PLY's sizes, at once;
+    others while iterating).
     """
     path, scratch = Path(path), Path(scratch)
     fmt = point_format(path)
     if fmt == "xyz":
         return _all_finite_or_raise(path, _stream_text(path, scratch))
-    if fmt == "pcd":
-        blocks = _stream_pcd(path, scratch)
+    if fmt in ("pcd", "ply"):
+        blocks = _stream_pcd(path, scratch) if fmt == "pcd" else _stream_ply(path, scratch)
         return None if blocks is None else _all_finite_or_raise(path, blocks)
     return None
 
@@ -95,10 +114,10 @@ class _LinePass:
 
     path: Path
     decode: Callable[[bytes], str]
-    comments: tuple[str, ...]
-    start: int = 0  # byte offset of the first line (a PCD body)
-    line_offset: int = 0  # lines before it (a PCD header)
-    max_rows: int | None = None  # rows to read (a PCD's POINTS), the rest ignored
+    comments: tuple[str, ...] | None
+    start: int = 0  # byte offset of the first line (a PCD body, a PLY's vertex lines)
+    line_offset: int = 0  # lines before it (a PCD header; a PLY header and other elements)
+    max_rows: int | None = None  # rows to read (a PCD's POINTS, a PLY's vertices), the rest ignored
     pts: bool = False  # the first line that is not blank or a comment may be a count
     n_rows: int = 0
     n_columns: int | None = None
@@ -234,19 +253,192 @@ def _stream_pcd_ascii(path: Path, header: PcdHeader, scratch: Path) -> Iterator[
 
 
 def _decode_ascii(data: bytes) -> str:
-    """Text of a PCD body's bytes, as read_points decodes it (a non-ASCII byte becomes U+FFFD)."""
+    """Text of a PCD or ascii PLY body's bytes, as read_points decodes it (a non-ASCII byte becomes U+FFFD)."""
     return data.decode("ascii", errors="replace")
 
 
 def _stream_pcd_binary(path: Path, header: PcdHeader) -> Iterator[PointCloud]:
-    """Blocks of a DATA binary PCD's records (read once more first when float colours need their peaks)."""
-    dtype, n, offset = header.record_dtype(), header.n_points, header.body_offset
+    """Blocks of a DATA binary PCD's records."""
+    float_colours = any(f.dtype.kind == "f" and f.name.lower() in _COLOR_CHANNELS for f in header.fields)
+    return _stream_records(
+        path, "pcd", header.record_dtype(), header.n_points, header.body_offset,
+        functools.partial(pcd_record_columns, header), float_colours=float_colours,
+    )  # fmt: skip
+
+
+def _stream_records(
+    path: Path, fmt: str, dtype: np.dtype, n: int, offset: int, columns_of: Callable[[np.ndarray], Columns],
+    *, float_colours: bool,
+) -> Iterator[PointCloud]:
+    """Blocks of the ``n`` records of ``dtype`` at byte ``offset`` (sizes checked before),
+    turned into columns by ``columns_of``; with ``float_colours``, read once more first for
+    the colour peaks."""
     peaks: dict[str, float] = {}
-    if any(f.dtype.kind == "f" and f.name.lower() in _COLOR_CHANNELS for f in header.fields):
+    if float_colours:
         for records in read_blocks(path, dtype, n, offset=offset):
-            _merge_color_peaks(peaks, pcd_record_columns(header, records))
+            _merge_color_peaks(peaks, columns_of(records))
     for records in read_blocks(path, dtype, n, offset=offset):
-        yield _finish_block(path, "pcd", pcd_record_columns(header, records), color_peaks=peaks)
+        yield _finish_block(path, fmt, columns_of(records), color_peaks=peaks)
+
+
+def _stream_ply(path: Path, scratch: Path) -> Iterator[PointCloud] | None:
+    """Blocks of a PLY file, or None for one read whole (a header longer than
+    PLY_HEADER_LIMIT, list properties in or before a binary vertex element); its header
+    is checked now."""
+    head = _read_ply_head(path)
+    if head is None:
+        return None
+    header = parse_ply_header(path, head)
+    before, vertex = find_ply_vertex(path, header)
+    if header.byte_order == "":
+        return _stream_ply_ascii(path, header, before, vertex, scratch)
+    return _stream_ply_binary(path, header, before, vertex)
+
+
+def _read_ply_head(path: Path) -> bytes | None:
+    """The first PLY_HEADER_LIMIT bytes of a PLY file: when they hold its header, or cannot
+    start one, all `parse_ply_header` reads of the whole file, so it parses or refuses
+    them alike; None when the header goes on past them."""
+    with open(path, "rb") as file:
+        head = file.read(PLY_HEADER_LIMIT)
+        if not head.strip() and _rest_is_blank(file):
+            raise empty_file_error(path)
+        end = head.find(b"end_header")
+        if head.startswith(b"ply") and (end < 0 or head.find(b"\n", end) < 0) and file.read(1):
+            return None
+    return head
+
+
+def _stream_ply_ascii(
+    path: Path, header: PlyHeader, before: list[PlyElement], vertex: PlyElement, scratch: Path
+) -> Iterator[PointCloud]:
+    """Blocks of an ascii PLY's vertices, with read_points' errors in its order. read_points
+    checks the body's line count before it parses a line; here the lines are counted first
+    only when there are no vertices or list properties (a carriage return ends a row for the
+    walk and not a line for the count, so the rows can all be there while the count fails),
+    and otherwise once a later check has failed: a body whose vertex lines all parse has
+    the lines."""
+    skip = sum(e.count for e in before)  # one line per item
+    if vertex.count == 0 or has_list_properties(vertex):
+        check_ply_ascii_lines(path, vertex, skip, _count_lines(path, header.body_offset))
+    if vertex.count == 0:
+        raise no_points_error(path)
+    if has_list_properties(vertex):
+        tables = _walk_ply_ascii(path, header, vertex, skip)
+    else:
+        tables = _parse_ply_ascii(path, header, vertex, skip)
+    yield from _ply_table_blocks(path, vertex, tables, scratch)
+
+
+def _parse_ply_ascii(path: Path, header: PlyHeader, vertex: PlyElement, skip: int) -> Iterator[np.ndarray]:
+    """(R, S) float64 tables of the vertex lines after the ``skip`` lines of other elements
+    (a vertex element without list properties), parsed block by block as the whole body is."""
+    first_line = header.n_lines + skip + 1
+    start = _skip_lines(path, header.body_offset, skip)
+    lines = _LinePass(path, _decode_ascii, None, start=start, line_offset=first_line - 1, max_rows=vertex.count)
+    try:
+        for table in lines.tables(defaults.CHUNK_READ_POINTS):
+            if table.shape[1] == len(vertex.properties):  # else an error once every line is parsed
+                yield table
+        check_ply_ascii_table(path, vertex, lines.n_rows, lines.n_columns or 0, first_line=first_line)
+    except InputError:
+        check_ply_ascii_lines(path, vertex, skip, _count_lines(path, header.body_offset))  # read_points' first check
+        raise
+
+
+def _walk_ply_ascii(path: Path, header: PlyHeader, vertex: PlyElement, skip: int) -> Iterator[np.ndarray]:
+    """(R, S) float64 tables of the scalar values of the vertex rows after the ``skip`` rows
+    of other elements (a vertex element with list properties), walked block by block. The
+    line count checked first leaves no row missing (see `ply._read_ply_ascii`)."""
+    block = defaults.CHUNK_READ_POINTS
+    first_line = header.n_lines + skip + 1
+    rows = itertools.islice(_split_lines(path, header.body_offset, block), skip, skip + vertex.count)
+    done = 0
+    while batch := list(itertools.islice(rows, block)):
+        yield walk_ply_ascii_rows(path, batch, vertex, first_line + done)
+        done += len(batch)
+
+
+def _ply_table_blocks(
+    path: Path, vertex: PlyElement, tables: Iterator[np.ndarray], scratch: Path
+) -> Iterator[PointCloud]:
+    """Blocks of a PLY from (R, S) tables of its scalar vertex properties; with float colours,
+    pass 1 writes the tables to a file in ``scratch`` while it takes the peaks, pass 2
+    reads them back."""
+    if not _has_float_colours(vertex):
+        for table in tables:
+            yield _finish_block(path, "ply", ply_table_columns(vertex, table))
+        return
+    peaks: dict[str, float] = {}
+    n = 0
+    with tempfile.TemporaryDirectory(dir=scratch, prefix="ply-") as tmp:
+        rows_path = Path(tmp) / "rows.bin"
+        with open(rows_path, "wb") as out:
+            for table in tables:
+                _merge_color_peaks(peaks, ply_table_columns(vertex, table))
+                out.write(table.tobytes())
+                n += len(table)
+        width = len(ply_scalar_properties(vertex))
+        for rows in read_blocks(rows_path, np.dtype((np.float64, (width,))), n):
+            yield _finish_block(path, "ply", ply_table_columns(vertex, rows), color_peaks=peaks)
+
+
+def _stream_ply_binary(
+    path: Path, header: PlyHeader, before: list[PlyElement], vertex: PlyElement
+) -> Iterator[PointCloud] | None:
+    """Blocks of a binary PLY's vertex records, or None when list properties in or before
+    the vertex element leave rows of no fixed size (read_points walks them one by one)."""
+    size = path.stat().st_size
+    offset = ply_binary_vertex_offset(path, header, before, size)
+    if offset is None or has_list_properties(vertex):
+        return None
+    if vertex.count == 0:
+        raise no_points_error(path)
+    record = ply_record_dtype(vertex, header.byte_order)
+    check_ply_binary_size(path, vertex, record, size - offset)
+    return _stream_records(
+        path, "ply", record, vertex.count, offset, functools.partial(ply_record_columns, vertex),
+        float_colours=_has_float_colours(vertex),
+    )  # fmt: skip
+
+
+def _has_float_colours(vertex: PlyElement) -> bool:
+    """Whether a vertex element has a float colour channel (scaled by the file's peak)."""
+    scalars = ply_scalar_properties(vertex)
+    return any(p.dtype.kind == "f" and p.name.lower() in _COLOR_CHANNELS for p in scalars)
+
+
+def _skip_lines(path: Path, offset: int, n: int) -> int:
+    """Byte offset just past the first ``n`` lines from byte ``offset`` (split on newlines,
+    as np.loadtxt's ``skiprows`` counts them); the file's end when it has fewer."""
+    with open(path, "rb") as file:
+        file.seek(offset)
+        while n > 0 and (lines := list(itertools.islice(file, min(n, defaults.CHUNK_READ_POINTS)))):
+            offset += sum(len(line) for line in lines)
+            n -= len(lines)
+    return offset
+
+
+def _count_lines(path: Path, offset: int) -> int:
+    """`count_lines` of the text from byte ``offset`` to the end (its newlines, and a last
+    line without one), by plain reads."""
+    n, last = 0, b"\n"
+    with open(path, "rb") as file:
+        file.seek(offset)
+        while chunk := file.read(_SCAN_BYTES):
+            n += chunk.count(b"\n")
+            last = chunk[-1:]
+    return n + (last != b"\n")
+
+
+def _split_lines(path: Path, offset: int, block: int) -> Iterator[str]:
+    """The lines of an ascii body from byte ``offset``, as ``str.splitlines`` splits its
+    decoded text (at carriage returns too), ``block`` newline-ended lines at a time: the
+    same lines, as a cut after a newline splits no line break."""
+    with open(path, "rb") as file:
+        file.seek(offset)
+        while data := b"".join(itertools.islice(file, block)):
+            yield from _decode_ascii(data).splitlines()
 
 
 def _merge_color_peaks(peaks: dict[str, float], columns: Columns) -> None:
@@ -282,7 +474,7 @@ def _all_finite_or_raise(path: Path, blocks: Iterator[PointCloud]) -> Iterator[P
 
 def _rest_is_blank(file: BinaryIO) -> bool:
     """Whether the rest of ``file`` holds nothing but ASCII whitespace (read_points' "empty")."""
-    while chunk := file.read(_BLANK_SCAN_BYTES):
+    while chunk := file.read(_SCAN_BYTES):
         if not chunk.isspace():
             return False
     return True

@@ -3,11 +3,10 @@
 The flow, for a cloud of any size:
 
 1. `build_index`: one streaming read of the input (LAS/LAZ through laspy's chunk iterator,
-   binary PLY by block reads, XYZ/TXT/PTS and PCD through `puup.io.stream`; the rest is
-   read whole once, see below) into a staging table, then two passes over it that sort the
-   points by grid cell into ``index.npy`` (a structured table: x y z float64 and the
-   attributes) with the row offsets of every cell. Peak memory: one block of
-   ``CHUNK_READ_POINTS`` rows.
+   XYZ/TXT/PTS, PCD and PLY through `puup.io.stream`; the rest is read whole once, see
+   below) into a staging table, then two passes over it that sort the points by grid
+   cell into ``index.npy`` (a structured table: x y z float64 and the attributes) with
+   the row offsets of every cell. Peak memory: one block of ``CHUNK_READ_POINTS`` rows.
 2. `plan_chunks`: one chunk per non-empty cell. The grid is in the scan's own units
    (metres for a georeferenced scan), aligned to multiples of the chunk size, over XY for
    LiDAR-like clouds (LAS/LAZ input, or a z extent at most CHUNK_FLAT_RATIO of the larger
@@ -38,8 +37,9 @@ chunk its point count and sha256). A rerun with the same arguments skips the fin
 chunks; an input changed since, or other arguments, is an error. The folder is removed
 once the output is written.
 
-Memory limits that remain: ASCII PLY, PLY with float colours and PCD binary_compressed
-(one LZF stream) are read whole once while the index is built.
+Memory limits that remain: PCD binary_compressed (one LZF stream), binary PLY with list
+properties in or before the vertex element (a mesh with its faces first, say) and PLY
+with a header longer than PLY_HEADER_LIMIT are read whole once while the index is built.
 """
 
 from __future__ import annotations
@@ -136,7 +136,8 @@ def choose_axes(bounds: np.ndarray, *, is_las: bool) -> int:
     """
     if is_las:
         return 2
-    extent = bounds[1] - bounds[0]
+    with np.errstate(over="ignore"):
+        extent = bounds[1] - bounds[0]
     return 2 if extent[2] <= defaults.CHUNK_FLAT_RATIO * max(extent[0], extent[1]) else 3
 
 
@@ -159,8 +160,10 @@ def default_chunk_size(bounds: np.ndarray, n_points: int, axes: int) -> float:
     geometric mean of the two largest extents (the xy extents for XY chunks). An irregular
     footprint only makes chunks smaller than the target.
     """
-    extent = np.sort((bounds[1] - bounds[0])[:3] if axes == 3 else (bounds[1] - bounds[0])[:2])[::-1]
-    span = math.sqrt(max(extent[0], 1e-12) * max(extent[1], extent[0] * 1e-6, 1e-12))
+    with np.errstate(over="ignore"):
+        extent = np.sort((bounds[1] - bounds[0])[:3] if axes == 3 else (bounds[1] - bounds[0])[:2])[::-1]
+    _check_extent(extent)
+    span = math.sqrt(max(extent[0], 1e-12)) * math.sqrt(max(extent[1], extent[0] * 1e-6, 1e-12))  # no overflow near 1e308
     size = span * math.sqrt(min(1.0, defaults.CHUNK_TARGET_POINTS / max(n_points, 1)))
     return _round_nice(size)
 
@@ -170,14 +173,26 @@ def make_grid(bounds: np.ndarray, size: float, axes: int) -> Grid:
     if not size > 0 or not math.isfinite(size):
         raise InputError(f"--chunk-size must be a number > 0, got {size:g}")
     lo, hi = bounds[0][:axes], bounds[1][:axes]
-    origin = np.floor(lo / size) * size
-    shape = np.floor((hi - origin) / size).astype(np.int64) + 1
-    if float(np.prod(shape.astype(np.float64))) > defaults.CHUNK_MAX_CELLS:
+    with np.errstate(over="ignore", invalid="ignore"):
+        _check_extent(hi - lo)
+        origin = np.floor(lo / size) * size
+        cells = np.floor((hi - origin) / size) + 1  # float: inf for a tiny size, not an int overflow
+        total = float(np.prod(cells))
+    if not total <= defaults.CHUNK_MAX_CELLS:
         raise InputError(
-            f"--chunk-size {size:g} cuts the cloud's extent into {int(np.prod(shape)):,} cells, more than "
+            f"--chunk-size {size:g} cuts the cloud's extent into {f'{total:,.4g}' if math.isfinite(total) else 'over 1e308'} cells, more than "
             f"{defaults.CHUNK_MAX_CELLS:,}; the size is in the cloud's own units: use a larger --chunk-size"
         )
-    return Grid(tuple(float(v) for v in origin), float(size), tuple(int(v) for v in shape))
+    return Grid(tuple(float(v) for v in origin), float(size), tuple(int(v) for v in cells))
+
+
+def _check_extent(extent: np.ndarray) -> None:
+    """InputError when the cloud's extent overflows float64 (coordinates near +-1e308)."""
+    if not np.isfinite(extent).all():
+        raise InputError(
+            "the cloud's coordinates span more than float64 can hold (values near 1e308); "
+            "check the file's coordinates and their scale"
+        )
 
 
 @dataclass(frozen=True)
@@ -487,94 +502,6 @@ def _las_colour_shift(peak: int) -> int:
     return 8 if peak > 255 else 0
 
 
-def _ply_vertex_layout(path: Path) -> tuple[str, list[str], np.dtype, int, int] | None:
-    """(format line, vertex element header lines, record dtype, byte offset, count) of a
-    binary PLY whose vertex element can be memory-mapped, or None: ASCII, list properties
-    in or before the vertex element, float colours (read_points scales those by the
-    file's maximum), a truncated body, or anything it does not understand."""
-    types = {
-        "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-        "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-        "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-    }  # fmt: skip
-    with open(path, "rb") as file:
-        head = file.read(1 << 16)
-    end = head.find(b"end_header")
-    newline = head.find(b"\n", end)
-    if not head.startswith(b"ply") or end < 0 or newline < 0:
-        return None
-    lines = head[:newline].decode("ascii", errors="replace").splitlines()
-    order, format_line = None, ""
-    elements: list[tuple[str, int, list[str], list[tuple[str, str]], bool]] = []
-    for line in lines[1:]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info", "end_header"):
-            continue
-        if words[0] == "format" and len(words) == 3:
-            order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(words[1])
-            format_line = line.strip()
-        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
-            elements.append((words[1], int(words[2]), [line.strip()], [], False))
-        elif words[0] == "property" and elements:
-            name, count, text, props, has_list = elements[-1]
-            if words[1] == "list":
-                has_list = True
-            elif len(words) == 3 and words[1] in types:
-                props.append((words[2], order + types[words[1]] if order else types[words[1]]))
-            else:
-                return None
-            text.append(line.strip())
-            elements[-1] = (name, count, text, props, has_list)
-        else:
-            return None
-    if order is None:
-        return None
-    offset = newline + 1
-    for name, count, text, props, has_list in elements:
-        if has_list:
-            return None
-        dtype = np.dtype(props)
-        if name == "vertex":
-            names = {p.lower() for p in dtype.names}
-            colour = [p for p in dtype.names if p.lower() in ("red", "green", "blue", "diffuse_red")]
-            if not {"x", "y", "z"} <= names or any(dtype[p].kind == "f" for p in colour):
-                return None
-            if path.stat().st_size < offset + count * dtype.itemsize or count == 0:
-                return None
-            return format_line, text, dtype, offset, count
-        offset += count * dtype.itemsize
-    return None
-
-
-def _stage_ply(path: Path, staging: _Staging) -> tuple[int, int]:
-    """Stream a binary PLY's vertex records into ``staging``, one block at a time; each
-    block is decoded by read_points (a small PLY of the block's records), so attributes
-    and dropped rows follow puup.io's rules. Returns (rows, rows dropped)."""
-    layout = _ply_vertex_layout(path)
-    if layout is None:
-        return _stage_whole(path, staging)
-    format_line, text, dtype, offset, count = layout
-    rows = dropped = 0
-    with tempfile.TemporaryDirectory() as tmp:
-        block_path = Path(tmp) / "block.ply"
-        for block in read_blocks(path, dtype, count, offset=offset):
-            header = ["ply", format_line, f"element vertex {len(block)}", *text[1:], "end_header", ""]
-            block_path.write_bytes("\n".join(header).encode("ascii") + np.ascontiguousarray(block).tobytes())
-            try:
-                cloud = read_points(block_path)
-            except InputError as exc:
-                if "no finite points" not in str(exc):
-                    raise InputError(str(exc).replace(str(block_path), str(path))) from None
-                dropped += len(block)
-                continue
-            staging.add(_cloud_to_table(cloud.points, cloud.attributes, _table_dtype(cloud.attributes)))
-            rows += len(cloud.points)
-            dropped += cloud.n_dropped
-    if rows == 0:
-        raise InputError(f"point file {path} has no finite points (all {count:,} have a NaN or infinite coordinate)")
-    return rows, dropped
-
-
 def _stage_blocks(blocks: Iterator, staging: _Staging) -> tuple[int, int]:
     """Stage the blocks of `puup.io.stream.stream_points`; returns (rows, rows dropped)."""
     rows = dropped = 0
@@ -588,8 +515,9 @@ def _stage_blocks(blocks: Iterator, staging: _Staging) -> tuple[int, int]:
 
 
 def _stage_whole(path: Path, staging: _Staging) -> tuple[int, int]:
-    """Inputs without a streaming reader (PCD binary_compressed, and the PLY that `_stage_ply`
-    leaves): read_points once (memory then depends on the input)."""
+    """Inputs without a streaming reader (PCD binary_compressed; binary PLY with list
+    properties in or before the vertex element; PLY whose header is longer than
+    PLY_HEADER_LIMIT): read_points once (memory then depends on the input)."""
     cloud = read_points(path)
     staging.add(_cloud_to_table(cloud.points, cloud.attributes, _table_dtype(cloud.attributes)))
     return len(cloud.points), cloud.n_dropped
@@ -621,8 +549,6 @@ def build_index(
     try:
         if fmt == "las":
             _, source = _stage_las(path, staging)
-        elif fmt == "ply":
-            _, dropped = _stage_ply(path, staging)
         elif (blocks := stream_points(path, work_dir)) is not None:
             _, dropped = _stage_blocks(blocks, staging)
         else:
@@ -994,21 +920,13 @@ def _merge_text(parts: list[Path], output: Path, *, pts: bool) -> int:
 
 
 def _ply_part_blocks(part: Path) -> Iterator[tuple[np.ndarray, dict[str, np.ndarray]]]:
-    """(points, attributes) of a PLY part written by write_points (`ply_writer`'s layout),
-    CHUNK_READ_POINTS at a time."""
-    layout = _ply_vertex_layout(part)
-    if layout is None:
-        raise PuupError(f"internal: part {part} is not a binary PLY of write_points")
-    _, _, dtype, offset, count = layout
-    for rows in read_blocks(part, dtype, count, offset=offset):
-        attributes = {}
-        if "nx" in dtype.names:
-            attributes["normals"] = np.stack([rows[n] for n in ("nx", "ny", "nz")], axis=1)
-        if "red" in dtype.names:
-            attributes["colors"] = np.stack([rows[n] for n in ("red", "green", "blue")], axis=1)
-        if "intensity" in dtype.names:
-            attributes["intensity"] = np.asarray(rows["intensity"])
-        yield np.stack([rows[a] for a in "xyz"], axis=1), attributes
+    """(points, attributes) of a PLY part written by write_points, CHUNK_READ_POINTS at a time."""
+    blocks = stream_points(part, part.parent)
+    if blocks is None:
+        raise PuupError(f"internal: part {part} cannot be read in blocks")
+    with contextlib.closing(blocks):
+        for cloud in blocks:
+            yield cloud.points, cloud.attributes
 
 
 def _merge_pcd(parts: list[Path], output: Path) -> int:

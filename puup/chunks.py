@@ -331,19 +331,12 @@ class PointIndex:
         return _table_dtype(self.attributes)
 
     def table(self) -> np.ndarray:
-        """A read-only memory map of the table (callers touch only the rows they need)."""
-        return open_table(self.table_path, self.dtype)
+        """The whole table, read into memory (for small indexes: tasks read `rows`)."""
+        return read_rows(self.table_path, self.dtype, 0, self.n_points)
 
     def rows(self, cell_id: int) -> np.ndarray:
         """Cell ``cell_id``'s rows, read into memory (`read_rows`)."""
         return read_rows(self.table_path, self.dtype, int(self.offsets[cell_id]), int(self.offsets[cell_id + 1]))
-
-
-def open_table(path: str | Path, dtype: np.dtype) -> np.ndarray:
-    """Read-only memory map of a raw table of ``dtype`` records (an empty array for an empty file)."""
-    if Path(path).stat().st_size == 0:
-        return np.empty(0, dtype)
-    return np.memmap(path, dtype=dtype, mode="r")
 
 
 def read_rows(path: str | Path, dtype: np.dtype, start: int, stop: int) -> np.ndarray:
@@ -933,7 +926,7 @@ def _merge_pcd(parts: list[Path], output: Path) -> int:
     """PCD from PLY parts in two streaming passes: the coordinates' extent and float32
     error over every part (`pcd_coordinate_type` of the whole output), then the header and
     each block's records: the bytes of one write_points of all the points."""
-    from puup.io.pcd import float32_error, pcd_coordinate_type_for, pcd_fields, pcd_header
+    from puup.io.pcd import float32_error, pcd_block_writer, pcd_coordinate_type_for
 
     lo, hi, error, total = np.full(3, np.inf), np.full(3, -np.inf), 0.0, 0
     for part in parts:
@@ -943,17 +936,11 @@ def _merge_pcd(parts: list[Path], output: Path) -> int:
             total += len(points)
     coord = pcd_coordinate_type_for(float((hi - lo).max()) if total > 1 else 0.0, error)
     with atomic_output(output) as file:
-        header_written = False
+        first = True
         for part in parts:
             for points, attributes in _ply_part_blocks(part):
-                fields = pcd_fields(points, attributes, coord)
-                if not header_written:
-                    file.write(pcd_header(fields, total).encode("ascii"))
-                    header_written = True
-                table = np.empty(len(points), dtype=[(name, code) for name, code, _ in fields])
-                for name, _, values in fields:
-                    table[name] = values
-                file.write(table.tobytes())
+                pcd_block_writer(points, attributes, coord, header_points=total if first else None)(file)
+                first = False
     return total
 
 

@@ -361,7 +361,7 @@ def pcd_coordinate_type_for(extent: float, error: float) -> str:
     return "<f4" if error <= PCD_FLOAT32_TOLERANCE * max(extent, np.finfo(np.float64).tiny) else "<f8"
 
 
-def pcd_fields(points: np.ndarray, attributes: dict[str, np.ndarray], coord: str) -> list:
+def _pcd_fields(points: np.ndarray, attributes: dict[str, np.ndarray], coord: str) -> list:
     """The [(name, dtype code, values)] records `pcd_writer` writes, coordinates as ``coord``."""
     fields = [("x", coord, points[:, 0]), ("y", coord, points[:, 1]), ("z", coord, points[:, 2])]
     if "normals" in attributes:
@@ -373,8 +373,8 @@ def pcd_fields(points: np.ndarray, attributes: dict[str, np.ndarray], coord: str
     return fields
 
 
-def pcd_header(fields: list, n: int) -> str:
-    """The header of a DATA binary PCD of ``n`` points with these `pcd_fields`."""
+def _pcd_header(fields: list, n: int) -> str:
+    """The header of a DATA binary PCD of ``n`` points with these `_pcd_fields`."""
     return (
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
         f"FIELDS {' '.join(name for name, _, _ in fields)}\n"
@@ -391,5 +391,15 @@ def pcd_writer(
     """Writer of a DATA binary PCD: x y z as `pcd_coordinate_type`, then normal_x normal_y
     normal_z F 4, rgb U 4 (packed, alpha 255) and intensity F 4 for the attributes given
     (``path``, ``source`` unused)."""
-    fields = pcd_fields(points, attributes, pcd_coordinate_type(points))
-    return binary_table_writer(pcd_header(fields, len(points)), fields, len(points))
+    return pcd_block_writer(points, attributes, pcd_coordinate_type(points), header_points=len(points))
+
+
+def pcd_block_writer(
+    points: np.ndarray, attributes: dict[str, np.ndarray], coord: str, *, header_points: int | None
+) -> Callable[[BinaryIO], None]:
+    """Writer of one block of a DATA binary PCD's records (`_pcd_fields`, coordinates as
+    ``coord``), after the header of a file of ``header_points`` points (None: no header;
+    a file written in blocks gives the first block the header)."""
+    fields = _pcd_fields(points, attributes, coord)
+    header = "" if header_points is None else _pcd_header(fields, header_points)
+    return binary_table_writer(header, fields, len(points))

@@ -168,3 +168,29 @@ def test_report_claims_and_table():
     assert table[2].startswith("| input (10 pts, reference) | 2.000 |")  # the input is never bold
     assert table[4].startswith("| EAR (n/a: the cgal package is not installed) | n/a |")
     assert table[5].startswith("| puup | **0.500** |")
+
+
+# ----------------------------------------------------------------------------- bench/noise_stages.py
+
+
+def test_noise_stages_variants_on_a_noisy_sphere():
+    """The stage variants return what they name, every variant is the default on an input that was
+    not denoised (k = 0), and denoising the output brings it nearer the true sphere."""
+    import noise_stages
+
+    raw = sphere(400) + np.random.default_rng(1).normal(0, 0.02, (400, 3))
+    points = raw * (1 / np.linalg.norm(raw, axis=1, keepdims=True)) * 0.5 + raw * 0.5  # half-way denoised
+    candidates = np.repeat(points, 4, axis=0) + np.random.default_rng(2).normal(0, 0.03, (1600, 3))
+    assert noise_stages.refine("raw", raw, points, candidates, 0.02, 20) is raw
+    assert noise_stages.refine("denoised", raw, points, candidates, 0.02, 20) is points
+    assert noise_stages.refine("network", raw, points, candidates, 0.02, 20) is candidates
+    default = noise_stages.refine("default", raw, points, candidates, 0.02, 20)
+    assert default.shape == (1600, 3)
+    for variant in noise_stages.VARIANTS:
+        np.testing.assert_array_equal(noise_stages.refine(variant, raw, points, candidates, 0.02, 0), default)
+    off = {v: np.abs(np.linalg.norm(noise_stages.refine(v, raw, points, candidates, 0.02, 20), axis=1) - 1).mean()
+           for v in ("default", "post", "tangent4")}
+    assert off["post"] < 0.9 * off["default"], off
+    assert off["tangent4"] < 1.5 * off["default"], off
+    with pytest.raises(ValueError, match="unknown variant 'nope'"):
+        noise_stages.refine("nope", raw, points, candidates, 0.02, 20)

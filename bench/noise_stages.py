@@ -17,6 +17,8 @@ from the same network outputs. Variants:
   ``post`` (the default, then the output denoised onto fits of 2k of its own points),
   ``wide-post`` (both), ``tangentN`` (N spreading steps whose moves keep only their part in the
   tangent plane of k-neighbour normals), ``spreadN`` (N spreading steps instead of 4).
+``--gate W`` keeps a denoising move only where it climbs the noisy input's density (kernel
+width W noise sigmas), before the network runs.
 
 Prints one markdown table per noise level; stderr: one line per shape and variant. The numbers
 in docs/benchmarks.md ("Noisy input stage by stage") come from ``--split train`` on ten train
@@ -53,6 +55,24 @@ def _normals(points: np.ndarray, k: int) -> np.ndarray:
     nb = cKDTree(points).query(points, k=k + 1)[1]
     rel = points[nb] - points[nb].mean(axis=1, keepdims=True)
     return np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))[1][:, :, 0]
+
+
+def density_gate(raw: np.ndarray, denoised: np.ndarray, width: float, k: int = 16) -> np.ndarray:
+    """Keep a denoising move only where the noisy input's density (Gaussian kernel of
+    ``width``, over the ``k`` nearest other input points) at the new position is at least
+    that at the old one; (N, 3) float64. Tried for thin parts, not adopted (docs/benchmarks.md)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(raw)
+
+    def density(x):
+        d, i = tree.query(x, k=k + 1)
+        w = np.exp(-0.5 * (d / width) ** 2)
+        w[i == np.arange(len(x))[:, None]] = 0.0  # not the point itself
+        return w.sum(axis=1)
+
+    keep = density(denoised) >= density(raw)
+    return np.where(keep[:, None], denoised, raw)
 
 
 def refine(variant: str, raw: np.ndarray, points: np.ndarray, candidates: np.ndarray, sigma: float, k: int) -> np.ndarray:
@@ -107,6 +127,8 @@ def main(argv=None) -> int:
     add("--noise", default="0.005,0.01", help="noise sigmas, fractions of the bounding-box diagonal (0: clean)")
     add("--variants", default=",".join(STAGES + VARIANTS), help=f"comma-separated subset of {','.join(STAGES + VARIANTS)}")
     add("--disks", type=int, default=300, help="NUC disks per shape (default 300)")
+    add("--gate", type=float, default=0.0, help="density gate on the denoising moves, kernel width in noise "
+        "sigmas (0: none, as puup does)")
     add("--out", type=Path, help="write the pooled numbers to this JSON file")
     args = parser.parse_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -127,6 +149,8 @@ def main(argv=None) -> int:
             estimate = estimate_noise(raw)
             k = denoise_neighbours(estimate)
             points = denoise_points(raw, k=min(k, len(raw) - 1), sigma=estimate.sigma) if k else raw
+            if args.gate > 0 and k:
+                points = density_gate(raw, points, args.gate * estimate.sigma)
             start = int(np.random.default_rng(defaults.SEED).integers(len(points)))
             candidates, _ = upsample_pass(points, model, RATE * len(points), start=start, refine=False)
             for variant in variants:

@@ -194,3 +194,17 @@ def test_noise_stages_variants_on_a_noisy_sphere():
     assert off["tangent4"] < 1.5 * off["default"], off
     with pytest.raises(ValueError, match="unknown variant 'nope'"):
         noise_stages.refine("nope", raw, points, candidates, 0.02, 20)
+
+
+def test_noise_stages_density_gate_refuses_moves_into_the_gap_between_two_sheets():
+    import noise_stages
+
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 25), np.linspace(0, 1, 25)), -1).reshape(-1, 2)
+    rng = np.random.default_rng(3)
+    one = np.column_stack([g, rng.normal(0, 0.01, len(g))])  # one noisy sheet
+    kept = noise_stages.density_gate(one, one * [1, 1, 0], 0.03)
+    assert (kept[:, 2] == 0).mean() > 0.6  # most moves onto the sheet climb the density
+    two = np.vstack([np.column_stack([g, np.full(len(g), z)]) for z in (-0.1, 0.1)])  # a thin part, 5 spacings thick
+    kept = noise_stages.density_gate(two, two * [1, 1, 0], 0.03)
+    assert (kept[:, 2] == 0).mean() < 0.05  # the gap between them is refused
+    np.testing.assert_array_equal(kept[kept[:, 2] != 0], two[kept[:, 2] != 0])

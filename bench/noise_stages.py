@@ -18,7 +18,8 @@ from the same network outputs. Variants:
   ``wide-post`` (both), ``tangentN`` (N spreading steps whose moves keep only their part in the
   tangent plane of k-neighbour normals), ``spreadN`` (N spreading steps instead of 4).
 ``--gate W`` keeps a denoising move only where it climbs the noisy input's density (kernel
-width W noise sigmas), before the network runs.
+width W noise sigmas), before the network runs; ``--coherence T`` refuses a denoising move
+when the moves of its 6 nearest input points have a mean cosine above T.
 
 Prints one markdown table per noise level; stderr: one line per shape and variant. The numbers
 in docs/benchmarks.md ("Noisy input stage by stage") come from ``--split train`` on ten train
@@ -72,6 +73,23 @@ def density_gate(raw: np.ndarray, denoised: np.ndarray, width: float, k: int = 1
         return w.sum(axis=1)
 
     keep = density(denoised) >= density(raw)
+    return np.where(keep[:, None], denoised, raw)
+
+
+def coherence_gate(raw: np.ndarray, denoised: np.ndarray, threshold: float, k: int = 6) -> np.ndarray:
+    """Refuse a denoising move when the moves of the point's ``k`` nearest input points go the
+    same way (mean cosine of the move directions above ``threshold``): noise moves
+    neighbours independently, while a fit across both sides of a thin part, or one that
+    flattens a curved patch, moves them together. (N, 3) float64. A lead for issue 12, not
+    used by puup (docs/benchmarks.md)."""
+    from scipy.spatial import cKDTree
+
+    move = denoised - raw
+    length = np.linalg.norm(move, axis=1)
+    unit = move / np.maximum(length, np.finfo(float).tiny)[:, None]
+    neighbours = cKDTree(raw).query(raw, k=k + 1)[1][:, 1:]
+    cosine = np.einsum("nc,nkc->nk", unit, unit[neighbours]).mean(axis=1)
+    keep = (cosine <= threshold) | (length == 0)
     return np.where(keep[:, None], denoised, raw)
 
 
@@ -129,6 +147,8 @@ def main(argv=None) -> int:
     add("--disks", type=int, default=300, help="NUC disks per shape (default 300)")
     add("--gate", type=float, default=0.0, help="density gate on the denoising moves, kernel width in noise "
         "sigmas (0: none, as puup does)")
+    add("--coherence", type=float, default=0.0, help="coherence gate on the denoising moves: refuse a move when "
+        "its 6 neighbours' moves have a mean cosine above this (0: none, as puup does)")
     add("--out", type=Path, help="write the pooled numbers to this JSON file")
     args = parser.parse_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -151,6 +171,8 @@ def main(argv=None) -> int:
             points = denoise_points(raw, k=min(k, len(raw) - 1), sigma=estimate.sigma) if k else raw
             if args.gate > 0 and k:
                 points = density_gate(raw, points, args.gate * estimate.sigma)
+            if args.coherence > 0 and k:
+                points = coherence_gate(raw, points, args.coherence)
             start = int(np.random.default_rng(defaults.SEED).integers(len(points)))
             candidates, _ = upsample_pass(points, model, RATE * len(points), start=start, refine=False)
             for variant in variants:

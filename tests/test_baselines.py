@@ -208,3 +208,18 @@ def test_noise_stages_density_gate_refuses_moves_into_the_gap_between_two_sheets
     kept = noise_stages.density_gate(two, two * [1, 1, 0], 0.03)
     assert (kept[:, 2] == 0).mean() < 0.05  # the gap between them is refused
     np.testing.assert_array_equal(kept[kept[:, 2] != 0], two[kept[:, 2] != 0])
+
+
+def test_noise_stages_coherence_gate_tells_a_thin_part_from_noise():
+    import noise_stages
+
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 25), np.linspace(0, 1, 25)), -1).reshape(-1, 2)
+    one = np.column_stack([g, np.random.default_rng(4).normal(0, 0.01, len(g))])  # noise: moves of random sign
+    kept = noise_stages.coherence_gate(one, one * [1, 1, 0], 0.5)
+    assert (kept[:, 2] == 0).mean() > 0.75
+    two = np.vstack([np.column_stack([g, np.full(len(g), z)]) for z in (-0.1, 0.1)])  # a thin part, 5 spacings thick
+    kept = noise_stages.coherence_gate(two, two * [1, 1, 0], 0.5)
+    np.testing.assert_array_equal(kept, two)  # each sheet's points all move one way: every move refused
+    two = np.vstack([np.column_stack([g, np.full(len(g), z)]) for z in (-0.02, 0.02)])  # thinner than one spacing:
+    kept = noise_stages.coherence_gate(two, two * [1, 1, 0], 0.5)  # each point's nearest is across, like noise
+    assert (kept[:, 2] == 0).all()

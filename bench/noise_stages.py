@@ -19,7 +19,8 @@ from the same network outputs. Variants:
   tangent plane of k-neighbour normals), ``spreadN`` (N spreading steps instead of 4).
 ``--gate W`` keeps a denoising move only where it climbs the noisy input's density (kernel
 width W noise sigmas), before the network runs; ``--coherence T`` refuses a denoising move
-when the moves of its 6 nearest input points have a mean cosine above T.
+when the moves of its K nearest input points (``--coherence-k``, 6) have a mean cosine above T,
+or cuts it to S noise sigmas (``--coherent-move``, 0).
 
 Prints one markdown table per noise level; stderr: one line per shape and variant. The numbers
 in docs/benchmarks.md ("Noisy input stage by stage") come from ``--split train`` on ten train
@@ -76,12 +77,13 @@ def density_gate(raw: np.ndarray, denoised: np.ndarray, width: float, k: int = 1
     return np.where(keep[:, None], denoised, raw)
 
 
-def coherence_gate(raw: np.ndarray, denoised: np.ndarray, threshold: float, k: int = 6) -> np.ndarray:
+def coherence_gate(raw: np.ndarray, denoised: np.ndarray, threshold: float, k: int = 6, clip: float = 0.0) -> np.ndarray:
     """Refuse a denoising move when the moves of the point's ``k`` nearest input points go the
     same way (mean cosine of the move directions above ``threshold``): noise moves
     neighbours independently, while a fit across both sides of a thin part, or one that
-    flattens a curved patch, moves them together. (N, 3) float64. A lead for issue 12, not
-    used by puup (docs/benchmarks.md)."""
+    flattens a curved patch, moves them together. A refused move is cut to length ``clip``
+    (0: the point stays). (N, 3) float64. A lead for issue 12, not used by puup
+    (docs/benchmarks.md)."""
     from scipy.spatial import cKDTree
 
     move = denoised - raw
@@ -89,8 +91,9 @@ def coherence_gate(raw: np.ndarray, denoised: np.ndarray, threshold: float, k: i
     unit = move / np.maximum(length, np.finfo(float).tiny)[:, None]
     neighbours = cKDTree(raw).query(raw, k=k + 1)[1][:, 1:]
     cosine = np.einsum("nc,nkc->nk", unit, unit[neighbours]).mean(axis=1)
-    keep = (cosine <= threshold) | (length == 0)
-    return np.where(keep[:, None], denoised, raw)
+    keep = (cosine <= threshold) | (length <= clip)
+    cut = raw + move * (clip / np.maximum(length, np.finfo(float).tiny))[:, None]
+    return np.where(keep[:, None], denoised, cut)
 
 
 def refine(variant: str, raw: np.ndarray, points: np.ndarray, candidates: np.ndarray, sigma: float, k: int) -> np.ndarray:
@@ -149,6 +152,9 @@ def main(argv=None) -> int:
         "sigmas (0: none, as puup does)")
     add("--coherence", type=float, default=0.0, help="coherence gate on the denoising moves: refuse a move when "
         "its 6 neighbours' moves have a mean cosine above this (0: none, as puup does)")
+    add("--coherence-k", type=int, default=6, help="neighbours of the coherence gate (default 6)")
+    add("--coherent-move", type=float, default=0.0, help="a move the coherence gate refuses is cut to this many "
+        "noise sigmas (default 0: the point stays)")
     add("--out", type=Path, help="write the pooled numbers to this JSON file")
     args = parser.parse_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -172,7 +178,7 @@ def main(argv=None) -> int:
             if args.gate > 0 and k:
                 points = density_gate(raw, points, args.gate * estimate.sigma)
             if args.coherence > 0 and k:
-                points = coherence_gate(raw, points, args.coherence)
+                points = coherence_gate(raw, points, args.coherence, args.coherence_k, args.coherent_move * estimate.sigma)
             start = int(np.random.default_rng(defaults.SEED).integers(len(points)))
             candidates, _ = upsample_pass(points, model, RATE * len(points), start=start, refine=False)
             for variant in variants:

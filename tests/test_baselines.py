@@ -223,3 +223,6 @@ def test_noise_stages_coherence_gate_tells_a_thin_part_from_noise():
     two = np.vstack([np.column_stack([g, np.full(len(g), z)]) for z in (-0.02, 0.02)])  # thinner than one spacing:
     kept = noise_stages.coherence_gate(two, two * [1, 1, 0], 0.5)  # each point's nearest is across, like noise
     assert (kept[:, 2] == 0).all()
+    two = np.vstack([np.column_stack([g, np.full(len(g), z)]) for z in (-0.1, 0.1)])
+    cut = noise_stages.coherence_gate(two, two * [1, 1, 0], 0.5, k=12, clip=0.03)  # refused moves cut to 0.03
+    np.testing.assert_allclose(np.abs(cut[:, 2]), 0.07)

@@ -23,8 +23,9 @@ when the moves of its K nearest input points (``--coherence-k``, 6) have a mean 
 or cuts it to S noise sigmas (``--coherent-move``, 0).
 
 Prints one markdown table per noise level; stderr: one line per shape and variant. The numbers
-in docs/benchmarks.md ("Noisy input stage by stage") come from ``--split train`` on ten train
-meshes; never choose anything on ``--split test``.
+in docs/benchmarks.md ("Noisy input stage by stage") come from ``--split train`` (ten train
+meshes, and all 42 for one gate setting) and ``--split val``; never choose anything on
+``--split test``.
 """
 from __future__ import annotations
 
@@ -103,6 +104,9 @@ def refine(variant: str, raw: np.ndarray, points: np.ndarray, candidates: np.nda
     def default_from(c):
         return clamp_to_inputs(project_to_surface(c, points), points)
 
+    def spread(iters=defaults.SPREAD_ITERS):
+        return spread_points(project_to_surface(candidates, points), points, rate=RATE, iters=iters)
+
     if variant == "raw":
         return raw
     if variant == "denoised":
@@ -112,17 +116,17 @@ def refine(variant: str, raw: np.ndarray, points: np.ndarray, candidates: np.nda
     if variant == "projected":
         return project_to_surface(candidates, points)
     if variant == "spread":
-        return spread_points(project_to_surface(candidates, points), points, rate=RATE)
+        return spread()
     if variant == "default" or k == 0:
-        return default_from(spread_points(project_to_surface(candidates, points), points, rate=RATE))
+        return default_from(spread())
     wide_k = min(max(defaults.REFINE_NEIGHBOURS, k), len(points))
     if variant in ("wide", "wide-post"):
         c = spread_points(project_to_surface(candidates, points, k=wide_k, max_residual=1.0), points, rate=RATE)
         out = clamp_to_inputs(project_to_surface(c, points, k=wide_k, max_residual=1.0), points)
     elif variant == "post":
-        out = default_from(spread_points(project_to_surface(candidates, points), points, rate=RATE))
+        out = default_from(spread())
     elif variant.startswith("spread"):
-        out = default_from(spread_points(project_to_surface(candidates, points), points, rate=RATE, iters=int(variant[6:])))
+        out = default_from(spread(int(variant[6:])))
     elif variant.startswith("tangent"):
         from scipy.spatial import cKDTree
 
@@ -140,6 +144,23 @@ def refine(variant: str, raw: np.ndarray, points: np.ndarray, candidates: np.nda
     return out
 
 
+def pipeline_inputs(raw: np.ndarray, model: Model, args: argparse.Namespace):
+    """What `refine` starts from, as `upsample_points` computes it for ``--denoise auto``:
+    ``(noise estimate, denoising k, the points the network sees, its outputs)``, with the
+    gates of ``args`` (``gate``, ``coherence``, ``coherence_k``, ``coherent_move``) on the
+    denoising moves."""
+    estimate = estimate_noise(raw)
+    k = denoise_neighbours(estimate)
+    points = denoise_points(raw, k=min(k, len(raw) - 1), sigma=estimate.sigma) if k else raw
+    if args.gate > 0 and k:
+        points = density_gate(raw, points, args.gate * estimate.sigma)
+    if args.coherence is not None and k:
+        points = coherence_gate(raw, points, args.coherence, args.coherence_k, args.coherent_move * estimate.sigma)
+    start = int(np.random.default_rng(defaults.SEED).integers(len(points)))
+    candidates, _ = upsample_pass(points, model, RATE * len(points), start=start, refine=False)
+    return estimate, k, points, candidates
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add = parser.add_argument
@@ -150,13 +171,19 @@ def main(argv=None) -> int:
     add("--disks", type=int, default=300, help="NUC disks per shape (default 300)")
     add("--gate", type=float, default=0.0, help="density gate on the denoising moves, kernel width in noise "
         "sigmas (0: none, as puup does)")
-    add("--coherence", type=float, default=0.0, help="coherence gate on the denoising moves: refuse a move when "
-        "its 6 neighbours' moves have a mean cosine above this (0: none, as puup does)")
+    add("--coherence", type=float, help="coherence gate on the denoising moves: refuse a move when its "
+        "--coherence-k neighbours' moves have a mean cosine above this (default: no gate, as puup does)")
     add("--coherence-k", type=int, default=6, help="neighbours of the coherence gate (default 6)")
     add("--coherent-move", type=float, default=0.0, help="a move the coherence gate refuses is cut to this many "
         "noise sigmas (default 0: the point stays)")
     add("--out", type=Path, help="write the pooled numbers to this JSON file")
     args = parser.parse_args(argv)
+    try:
+        args.noise = [float(v) for v in args.noise.split(",") if v.strip()]
+    except ValueError:
+        parser.error(f"--noise must be comma-separated numbers, got {args.noise!r}")
+    if args.disks < 1 or args.coherence_k < 1:
+        parser.error(f"--disks and --coherence-k must be >= 1, got {args.disks} and {args.coherence_k}")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in STAGES + VARIANTS]
     if unknown:
@@ -165,22 +192,14 @@ def main(argv=None) -> int:
     model = Model(default_model_path())
     protocol = U.PROTOCOLS[0]
     pooled: dict[str, dict] = {}
-    for noise in (float(v) for v in args.noise.split(",")):
+    for noise in args.noise:
         per: dict[str, list[dict]] = {v: [] for v in variants}
         for index, path in shapes:
             mesh_file = read_mesh(path)
             vertices = normalise_mesh_vertices(mesh_file.vertices)
             mesh = (vertices, mesh_file.faces)
             raw, gt = U.protocol_samples(vertices, mesh_file.faces, protocol, index, 0, noise)
-            estimate = estimate_noise(raw)
-            k = denoise_neighbours(estimate)
-            points = denoise_points(raw, k=min(k, len(raw) - 1), sigma=estimate.sigma) if k else raw
-            if args.gate > 0 and k:
-                points = density_gate(raw, points, args.gate * estimate.sigma)
-            if args.coherence > 0 and k:
-                points = coherence_gate(raw, points, args.coherence, args.coherence_k, args.coherent_move * estimate.sigma)
-            start = int(np.random.default_rng(defaults.SEED).integers(len(points)))
-            candidates, _ = upsample_pass(points, model, RATE * len(points), start=start, refine=False)
+            estimate, k, points, candidates = pipeline_inputs(raw, model, args)
             for variant in variants:
                 t0 = time.perf_counter()
                 out = refine(variant, raw, points, candidates, estimate.sigma, k)

@@ -226,3 +226,22 @@ def test_noise_stages_coherence_gate_tells_a_thin_part_from_noise():
     two = np.vstack([np.column_stack([g, np.full(len(g), z)]) for z in (-0.1, 0.1)])
     cut = noise_stages.coherence_gate(two, two * [1, 1, 0], 0.5, k=12, clip=0.03)  # refused moves cut to 0.03
     np.testing.assert_allclose(np.abs(cut[:, 2]), 0.07)
+
+
+def test_noise_stages_default_is_puups_pipeline():
+    """The script's default stage, from its own denoising and network run, is what
+    `upsample_points` returns for the same noisy input: the stages it reports are puup's."""
+    import argparse
+
+    import noise_stages
+    from puup.model import Model, default_model_path
+    from puup.pipeline import upsample_points
+
+    raw = sphere(2000) + np.random.default_rng(5).normal(0, 0.02, (2000, 3))
+    model = Model(default_model_path())
+    args = argparse.Namespace(gate=0.0, coherence=None, coherence_k=6, coherent_move=0.0)
+    estimate, k, points, candidates = noise_stages.pipeline_inputs(raw, model, args)
+    assert k > 0 and not np.array_equal(points, raw)  # the denoising ran
+    want = upsample_points(raw, model, rate=4)
+    assert want.denoise_k == k
+    np.testing.assert_array_equal(noise_stages.refine("default", raw, points, candidates, estimate.sigma, k), want.points)

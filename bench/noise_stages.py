@@ -150,7 +150,7 @@ def pipeline_inputs(raw: np.ndarray, model: Model, args: argparse.Namespace):
     gates of ``args`` (``gate``, ``coherence``, ``coherence_k``, ``coherent_move``) on the
     denoising moves."""
     estimate = estimate_noise(raw)
-    k = denoise_neighbours(estimate)
+    k = denoise_neighbours(estimate) if args.denoise else 0
     points = denoise_points(raw, k=min(k, len(raw) - 1), sigma=estimate.sigma) if k else raw
     if args.gate > 0 and k:
         points = density_gate(raw, points, args.gate * estimate.sigma)
@@ -176,6 +176,9 @@ def main(argv=None) -> int:
     add("--coherence-k", type=int, default=6, help="neighbours of the coherence gate (default 6)")
     add("--coherent-move", type=float, default=0.0, help="a move the coherence gate refuses is cut to this many "
         "noise sigmas (default 0: the point stays)")
+    add("--model", type=Path, help="puup model file (default: the bundled model)")
+    add("--no-denoise", dest="denoise", action="store_false", help="give the network the noisy input, as "
+        "`puup upsample --denoise off` does")
     add("--out", type=Path, help="write the pooled numbers to this JSON file")
     args = parser.parse_args(argv)
     try:
@@ -189,7 +192,7 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown --variants {unknown}; known: {', '.join(STAGES + VARIANTS)}")
     shapes = select_shapes(list_meshes(U.SPLITS_DIR / args.split), args.shapes)
-    model = Model(default_model_path())
+    model = Model(args.model or default_model_path())
     protocol = U.PROTOCOLS[0]
     pooled: dict[str, dict] = {}
     for noise in args.noise:

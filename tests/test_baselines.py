@@ -239,7 +239,7 @@ def test_noise_stages_default_is_puups_pipeline():
 
     raw = sphere(2000) + np.random.default_rng(5).normal(0, 0.02, (2000, 3))
     model = Model(default_model_path())
-    args = argparse.Namespace(gate=0.0, coherence=None, coherence_k=6, coherent_move=0.0)
+    args = argparse.Namespace(gate=0.0, coherence=None, coherence_k=6, coherent_move=0.0, denoise=True)
     estimate, k, points, candidates = noise_stages.pipeline_inputs(raw, model, args)
     assert k > 0 and not np.array_equal(points, raw)  # the denoising ran
     want = upsample_points(raw, model, rate=4)

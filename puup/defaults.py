@@ -52,6 +52,12 @@ NOISE_THRESHOLD = 0.04
 DENOISE_SCALE = 300.0
 DENOISE_MIN_NEIGHBOURS = 12
 DENOISE_MAX_NEIGHBOURS = 64
+# With the noise-trained model (NOISY_MODEL_NAME, run on input above NOISE_THRESHOLD): noise ratio above which the
+# input is still denoised before that model sees it (below it, the model gets the raw input), and the scale of that
+# denoising fit's neighbours (k = NOISY_DENOISE_SCALE x ratio, clipped to [DENOISE_MIN, DENOISE_MAX]_NEIGHBOURS).
+# TO BE SET BY MEASUREMENT: both values are placeholders until the final noisy model's weights are measured.
+NOISY_DENOISE_THRESHOLD = 0.08
+NOISY_DENOISE_SCALE = 300.0
 # Largest move of a denoised point, in estimated noise sigmas: a fit across a thin part cannot drag points far.
 # Weighted RMS residual of the denoising fit, in noise sigmas, above which a point stays: its neighbours are more
 # than one noisy sheet (thin parts, creases). Chosen together on the six train meshes above plus four hard ones
@@ -107,6 +113,10 @@ SEED = 0
 METADATA_FORMAT_VERSION = 1
 # The model bundled in the package.
 DEFAULT_MODEL_NAME = "punet_x4.onnx"
+# The bundled model for noisy input: the default model fine-tuned with noise augmentation, run on the first pass of
+# an input whose noise estimate is above NOISE_THRESHOLD (puup.pipeline.upsample_points); on noisy clouds it beat the
+# default model after denoising, while clean input keeps the default model. Same rate, patch size and metadata.
+NOISY_MODEL_NAME = "punet_x4_noisy.onnx"
 # Weight precisions a model file may declare (metadata "precision"; files without the key are fp32).
 FILE_PRECISIONS = ("fp32", "int8")
 # Precisions puup runs a model in (`--precision`): a file's own (fp32, int8), or bf16: an fp32 file through OpenVINO with

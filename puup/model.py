@@ -66,14 +66,38 @@ def int8_model_path(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}_int8{path.suffix}")
 
 
+def _bundled_model_path(name: str, precision: str) -> Path:
+    """The bundled file ``name`` of puup.models, or its int8 copy for ``precision="int8"``
+    (``"bf16"`` runs the fp32 file)."""
+    if precision not in defaults.PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}")
+    path = Path(str(resources.files("puup.models").joinpath(name)))
+    return int8_model_path(path) if precision == "int8" else path
+
+
 def default_model_path(precision: str = "fp32") -> Path:
     """The model bundled with the package, or its int8 copy for ``precision="int8"``
     (about twice as fast on CPU; quality cost in docs/benchmarks.md). ``"bf16"`` runs the
     fp32 file (in mixed precision, `Model`), so it gives the fp32 file's path."""
-    if precision not in defaults.PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}")
-    path = Path(str(resources.files("puup.models").joinpath(defaults.DEFAULT_MODEL_NAME)))
-    return int8_model_path(path) if precision == "int8" else path
+    return _bundled_model_path(defaults.DEFAULT_MODEL_NAME, precision)
+
+
+def default_noisy_model_path(precision: str = "fp32") -> Path:
+    """The bundled noise-trained model (defaults.NOISY_MODEL_NAME: what `puup upsample` runs
+    on noisy input), or its int8 copy for ``precision="int8"``; ``"bf16"`` gives the fp32
+    file's path, as `default_model_path` does."""
+    return _bundled_model_path(defaults.NOISY_MODEL_NAME, precision)
+
+
+def check_model_file(path: str | Path, *, param: str = "model") -> Path:
+    """``path`` as a Path; InputError naming the parameter ``param`` when it is a folder or
+    does not exist (the first checks of `Model`, cheap enough to run before loading)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{{{param}}} {path} is a folder; give an .onnx model file", params=[param])
+    if not path.is_file():
+        raise InputError(f"{{{param}}} {path} does not exist; check the path", params=[param])
+    return path
 
 
 def probe_patch(patch_size: int) -> np.ndarray:
@@ -447,11 +471,7 @@ class Model:
         self, path: str | Path | None = None, *, threads: int | None = None, device: str = "cpu",
         engine: str = defaults.ENGINES[0], precision: str | None = None, probe: bool = True,
     ):
-        self.path = Path(path) if path is not None else default_model_path(precision or "fp32")
-        if self.path.is_dir():
-            raise InputError(f"{{model}} {self.path} is a folder; give an .onnx model file", params=["model"])
-        if not self.path.is_file():
-            raise InputError(f"{{model}} {self.path} does not exist; check the path", params=["model"])
+        self.path = check_model_file(path if path is not None else default_model_path(precision or "fp32"))
         if device not in defaults.DEVICES:
             raise InputError(f"{{device}} must be one of {', '.join(defaults.DEVICES)}, got {device!r}", params=["device"])
         if engine not in defaults.ENGINES:

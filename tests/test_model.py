@@ -84,6 +84,30 @@ def test_bundled_int8_copy_loads():
         default_model_path("fp16")
 
 
+def test_bundled_noisy_model_and_its_int8_copy_load():
+    from puup import defaults
+    from puup.model import default_noisy_model_path, int8_model_path
+
+    path = default_noisy_model_path()
+    assert path.name == defaults.NOISY_MODEL_NAME and path.parent == default_model_path().parent
+    assert default_noisy_model_path("int8") == int8_model_path(path) and default_noisy_model_path("bf16") == path
+    fp32, int8 = Model(path, probe=False), Model(default_noisy_model_path("int8"), probe=False)
+    assert fp32.info.precision == "fp32" and int8.info.precision == "int8"
+    assert fp32.rate == int8.rate == Model(probe=False).rate  # upsample_points refuses a noisy model of another rate
+    with pytest.raises(ValueError, match="precision must be one of fp32, int8, bf16, got 'fp16'"):
+        default_noisy_model_path("fp16")
+
+
+def test_check_model_file_names_the_parameter(tmp_path):
+    from puup.model import check_model_file
+
+    with pytest.raises(InputError, match=r"^noisy_model .* is a folder; give an .onnx model file$"):
+        check_model_file(tmp_path, param="noisy_model")
+    with pytest.raises(InputError, match=r"^model .*nope.onnx does not exist; check the path$"):
+        check_model_file(tmp_path / "nope.onnx")
+    assert check_model_file(str(default_model_path())) == default_model_path()
+
+
 def test_cuda_without_the_gpu_package_is_named(tiny_model):
     import onnxruntime as ort
 

@@ -255,3 +255,30 @@ def test_denoise_neighbours_grows_with_the_noise():
     assert denoise_neighbours(NoiseEstimate(0.06, 1.0, 1.0)) == 18
     assert denoise_neighbours(NoiseEstimate(0.11, 1.0, 1.0)) == 33
     assert denoise_neighbours(NoiseEstimate(1.0, 1.0, 1.0)) == defaults.DENOISE_MAX_NEIGHBOURS
+
+
+def test_noisy_denoise_neighbours_hand_computed(monkeypatch):
+    # pinned schedule (the defaults are placeholders until measured): 0 up to the threshold, then scale x ratio clipped
+    from puup import defaults
+    from puup.refine import NoiseEstimate, noisy_denoise_neighbours
+
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_THRESHOLD", 0.08)
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 300.0)
+    k = lambda ratio: noisy_denoise_neighbours(NoiseEstimate(ratio, 1.0, 1.0))  # noqa: E731
+    assert [k(0.0), k(0.06), k(0.08)] == [0, 0, 0]  # the noise-trained model gets the raw input
+    assert k(0.0801) == 24 and k(0.1) == 30 and k(0.15) == 45
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 10.0)
+    assert k(0.1) == defaults.DENOISE_MIN_NEIGHBOURS and k(0.09) == defaults.DENOISE_MIN_NEIGHBOURS
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 1000.0)
+    assert k(0.1) == defaults.DENOISE_MAX_NEIGHBOURS
+
+
+def test_noisy_denoise_neighbours_with_the_defaults_is_a_schedule():
+    # whatever the measured values: 0 at and below the threshold, then non-decreasing within the clip range
+    from puup import defaults
+    from puup.refine import NoiseEstimate, noisy_denoise_neighbours
+
+    t = defaults.NOISY_DENOISE_THRESHOLD
+    assert noisy_denoise_neighbours(NoiseEstimate(t, 1.0, 1.0)) == 0
+    ks = [noisy_denoise_neighbours(NoiseEstimate(t + d, 1.0, 1.0)) for d in (1e-6, 0.01, 0.05, 0.2, 1.0)]
+    assert ks == sorted(ks) and all(defaults.DENOISE_MIN_NEIGHBOURS <= k <= defaults.DENOISE_MAX_NEIGHBOURS for k in ks)

@@ -15,7 +15,8 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, project_to_surface, spread_points
+from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, noisy_denoise_neighbours,
+                         project_to_surface, spread_points)
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -53,7 +54,9 @@ class UpsampleResult:
     """``points (M, 3) float64`` and what each pass did; ``noise``: the input's estimated
     noise (refine.NoiseEstimate; None with denoise="off"), ``denoise_k``: the neighbours
     of the denoising fit applied to the input before the first pass (0: none),
-    ``denoise_s``: the seconds both took."""
+    ``denoise_s``: the seconds both took (and loading the noisy model, when it was loaded);
+    ``noisy``: whether the first pass ran the noisy model (``upsample_points(noisy_model=...)``)
+    instead of the default one."""
 
     points: np.ndarray
     rate: float
@@ -61,6 +64,7 @@ class UpsampleResult:
     noise: NoiseEstimate | None = None
     denoise_k: int = 0
     denoise_s: float = 0.0
+    noisy: bool = False
 
 
 def plan_passes(n: int, model_rate: int, *, rate: float | None = None, iters: int | None = None) -> list[PassPlan]:
@@ -228,6 +232,20 @@ def carry_attributes(source: np.ndarray, attributes: dict[str, np.ndarray], poin
     return {name: np.asarray(values)[nearest] for name, values in attributes.items()}
 
 
+def load_noisy_model(noisy_model: Model | Callable[[], Model], model: Model) -> Model:
+    """The noisy model `upsample_points` runs (``noisy_model``, or what calling it returns),
+    checked against ``model``: InputError unless its rate is ``model``'s, since the passes
+    are planned with that rate."""
+    net = noisy_model() if callable(noisy_model) else noisy_model
+    if net.rate != model.rate:
+        raise InputError(
+            f"{{noisy_model}} {getattr(net, 'path', '')} upsamples x{net.rate} per pass, but {{model}} "
+            f"{getattr(model, 'path', '')} x{model.rate}; give a noise-trained model of the same rate, or "
+            "{noisy_model=None} to run the model alone", params=["noisy_model", "model", "noisy_model=None"],
+        )
+    return net
+
+
 def upsample_points(
     points: np.ndarray,
     model: Model,
@@ -242,6 +260,7 @@ def upsample_points(
     on_pass: Callable[[int, int, int], None] | None = None,
     on_batch: Callable[[int, int], None] | None = None,
     check_memory: bool = True,
+    noisy_model: Model | Callable[[], Model] | None = None,
 ) -> UpsampleResult:
     """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
 
@@ -250,7 +269,14 @@ def upsample_points(
     estimates the input's noise (refine.estimate_noise) and, above
     defaults.NOISE_THRESHOLD, moves the input onto wider local fits first
     (refine.denoise_points with refine.denoise_neighbours' k); "off" never; an int k
-    always denoises with k neighbours. on_pass(i, n_passes, n_patches_estimate)
+    always denoises with k neighbours. noisy_model: a model trained on noisy patches, or a
+    zero-argument callable returning one (called only when an input needs it, so it loads
+    lazily), or None. Under denoise="auto" only, when the input is noisy (its
+    refine.denoise_neighbours k is above 0) and noisy_model is given, the first pass runs
+    noisy_model on the input denoised only with refine.noisy_denoise_neighbours' k (0: the
+    raw input); later passes see puup's own output and run `model`. Its rate must be
+    `model`'s (InputError when it is loaded). Without it, or with denoise "off" or an int,
+    the output is the same bit for bit as with noisy_model=None. on_pass(i, n_passes, n_patches_estimate)
     announces each pass. check_memory: before the first pass, refuse work whose memory
     estimate (`estimate_memory`) exceeds what the machine has available (see
     `check_memory_for`). Raises InputError for fewer than defaults.MIN_POINTS points.
@@ -268,13 +294,21 @@ def upsample_points(
     plans = plan_passes(n, model.rate, rate=rate, iters=iters)
     if check_memory:
         check_memory_for(plans, model.rate, rate=rate, iters=iters)
+    if noisy_model is not None and not callable(noisy_model) and not hasattr(noisy_model, "run"):
+        raise InputError(f"{{noisy_model}} must be a Model, a function returning one, or None, got {type(noisy_model).__name__}",
+                         params=["noisy_model"])
     rng = np.random.default_rng(seed)
     result = UpsampleResult(points, float(rate if rate is not None else plans[-1].n_out / n))
     current = points
+    first_model = model
     if denoise != "off" and (n >= defaults.NOISE_MIN_POINTS if denoise == "auto" else n > defaults.NOISE_NEIGHBOURS):
         t0 = time.perf_counter()
         result.noise = estimate_noise(points)
         result.denoise_k = denoise_neighbours(result.noise) if denoise == "auto" else int(denoise)
+        if denoise == "auto" and result.denoise_k and noisy_model is not None:
+            first_model = load_noisy_model(noisy_model, model)
+            result.noisy = True
+            result.denoise_k = noisy_denoise_neighbours(result.noise)
         if result.denoise_k:
             current = denoise_points(points, k=min(result.denoise_k, n - 1), sigma=result.noise.sigma)
         result.denoise_s = time.perf_counter() - t0
@@ -282,7 +316,8 @@ def upsample_points(
         if on_pass is not None:
             on_pass(i, len(plans), plan.n_in)
         start = int(rng.integers(len(current)))
-        current, stats = upsample_pass(current, model, plan.n_out, batch_size=batch_size, start=start, refine=refine, spread=spread, on_batch=on_batch)
+        net = first_model if i == 0 else model
+        current, stats = upsample_pass(current, net, plan.n_out, batch_size=batch_size, start=start, refine=refine, spread=spread, on_batch=on_batch)
         result.passes.append(stats)
     result.points = current
     return result

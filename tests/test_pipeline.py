@@ -188,3 +188,109 @@ def test_available_memory_is_positive_here():
 
     have = available_memory()
     assert have is None or have > 0
+
+
+# ----------------------------------------------------------------------------- the noisy model
+
+
+class CountingModel:
+    """A Model as upsample_pass uses it (rate, patch_size, run), counting its batches."""
+
+    def __init__(self, net):
+        self.net, self.path, self.batches = net, net.path, 0
+
+    @property
+    def rate(self):
+        return self.net.rate
+
+    @property
+    def patch_size(self):
+        return self.net.patch_size
+
+    def run(self, patches):
+        self.batches += 1
+        return self.net.run(patches)
+
+
+def noisy_sphere(n=2000, sigma=0.02):
+    """The unit sphere of tests/test_baselines.py and its noisy copy (Gaussian, sigma in radii)."""
+    clean = sphere(n)
+    return clean, clean + np.random.default_rng(1).normal(0, sigma, clean.shape)
+
+
+@pytest.fixture(scope="module")
+def bundled_pair():
+    from puup.model import default_noisy_model_path
+
+    return Model(threads=1), Model(default_noisy_model_path(), threads=1)
+
+
+def test_noisy_input_runs_the_noisy_model_and_clean_input_does_not(bundled_pair):
+    from puup.refine import denoise_neighbours, noisy_denoise_neighbours
+
+    net, noisy_net = bundled_pair
+    clean, noisy = noisy_sphere()
+    spy = CountingModel(noisy_net)
+    on_clean = upsample_points(clean, net, noisy_model=spy)
+    assert not on_clean.noisy and spy.batches == 0 and on_clean.denoise_k == 0
+    assert np.array_equal(on_clean.points, upsample_points(clean, net).points)
+    with_noisy, without = upsample_points(noisy, net, noisy_model=spy), upsample_points(noisy, net)
+    assert with_noisy.noisy and not without.noisy and spy.batches > 0
+    assert denoise_neighbours(with_noisy.noise) > 0  # noisy by the default model's own test
+    assert with_noisy.denoise_k == noisy_denoise_neighbours(with_noisy.noise)
+    assert without.denoise_k == denoise_neighbours(without.noise) > 0
+    assert with_noisy.points.shape == without.points.shape == (8000, 3)
+    assert not np.array_equal(with_noisy.points, without.points)
+
+
+def test_without_a_noisy_model_the_output_is_the_old_pipeline_bit_for_bit(bundled_pair):
+    # noisy_model=None, denoise "off" or an int: the default model's output as before the noisy model existed
+    from puup.pipeline import upsample_pass
+    from puup.refine import denoise_neighbours, denoise_points, estimate_noise
+
+    net, noisy_net = bundled_pair
+    _, noisy = noisy_sphere(1000, sigma=0.03)
+    noise = estimate_noise(noisy)
+    assert denoise_neighbours(noise) > 0  # noisy: "auto" would run the noisy model if it were given
+    denoised = denoise_points(noisy, k=denoise_neighbours(noise), sigma=noise.sigma)
+    start = int(np.random.default_rng(0).integers(len(denoised)))
+    old = upsample_pass(denoised, net, 4 * len(noisy), start=start)[0]
+    assert np.array_equal(upsample_points(noisy, net, noisy_model=None).points, old)
+    for denoise in ("off", 20):
+        spy = CountingModel(noisy_net)
+        given = upsample_points(noisy, net, denoise=denoise, noisy_model=spy)
+        assert not given.noisy and spy.batches == 0
+        assert np.array_equal(given.points, upsample_points(noisy, net, denoise=denoise).points)
+
+
+def test_the_noisy_model_loads_lazily_and_runs_the_first_pass_only(tmp_path):
+    from model_files import repeat_model
+
+    net = Model(repeat_model(tmp_path / "default.onnx"))
+    counted = CountingModel(net)
+    loads = []
+
+    def load():
+        loads.append(1)
+        return CountingModel(Model(repeat_model(tmp_path / "noisy.onnx")))
+
+    clean, noisy = noisy_sphere(600, sigma=0.04)
+    assert not upsample_points(clean, counted, noisy_model=load).noisy and loads == []
+    counted.batches = 0
+    res = upsample_points(noisy, counted, noisy_model=load, iters=2)
+    assert res.noisy and loads == [1]
+    assert counted.batches == -(-res.passes[1].patches // 8)  # the second pass alone, in batches of defaults.BATCH_SIZE
+
+
+def test_a_noisy_model_of_another_rate_is_refused_when_it_is_loaded(tmp_path):
+    from model_files import repeat_model
+
+    net = Model(repeat_model(tmp_path / "x4.onnx"))
+    other = Model(repeat_model(tmp_path / "x2.onnx", rate=2))
+    clean, noisy = noisy_sphere(600, sigma=0.04)
+    assert not upsample_points(clean, net, noisy_model=other).noisy  # not needed, not checked
+    with pytest.raises(InputError, match=r"^noisy_model .*x2.onnx upsamples x2 per pass, but model .*x4.onnx x4; give a "
+                                         r"noise-trained model of the same rate, or noisy_model=None"):
+        upsample_points(noisy, net, noisy_model=other)
+    with pytest.raises(InputError, match=r"^noisy_model must be a Model, a function returning one, or None, got str"):
+        upsample_points(noisy, net, noisy_model="noisy.onnx")

@@ -41,7 +41,9 @@ class Upsampled:
     arrays carried from each new point's nearest input point (``colors (M, 3) uint8``,
     ``normals (M, 3) float32``, ``intensity (M,)``; empty with ``carry_attributes=False``);
     passes: one ``PassStats`` per pass of the model; seconds: wall time of the call;
-    engine: the inference engine that ran the model (``"onnxruntime"`` or ``"openvino"``).
+    engine: the inference engine that ran the model (``"onnxruntime"`` or ``"openvino"``);
+    noisy_model: the noise-trained model file that ran the first pass (the input was noisy),
+    or None when ``model`` ran every pass.
     """
 
     points: np.ndarray
@@ -60,6 +62,7 @@ class Upsampled:
     denoise_k: int = 0
     source: Any = field(default=None, repr=False)
     engine: str = defaults.ENGINES[0]
+    noisy_model: Path | None = None
 
     def to_open3d(self):
         """The points (and colours and normals, if carried) as an ``open3d.geometry.PointCloud``."""
@@ -80,6 +83,7 @@ class Upsampled:
             "output_points": len(self.points), "rate": self.rate, "model": str(self.model), "precision": self.precision,
             "refine": self.refine, "spread": self.spread if self.refine else 0, "device": self.device, "engine": self.engine,
             "noise_ratio": self.noise_ratio, "denoise_k": self.denoise_k,
+            "noisy_model": None if self.noisy_model is None else str(self.noisy_model),
             "seconds": self.seconds, "passes": [vars(p) for p in self.passes], "attributes": sorted(self.attributes),
         }  # fmt: skip
 
@@ -160,11 +164,18 @@ class Upsampler:
     threads: the engine's CPU threads [default: all cores]; device: ``"cpu"`` or ``"cuda"``;
     engine: ``"onnxruntime"`` (the default) or ``"openvino"`` (the openvino extra; fp32 models
     on the CPU, outputs within defaults.ENGINE_TOLERANCE of onnxruntime's; `puup.model.Model`).
+    noisy_model: the model run on noisy input (``denoise="auto"``, see
+    `puup.pipeline.upsample_points`): ``"auto"`` [default] the bundled noise-trained model
+    (`puup.model.default_noisy_model_path` of ``precision``) when ``model`` is None, and none
+    when you give your own ``model``; a path: that file; None: ``model`` for every input. It
+    is loaded with the same precision, threads, device and engine at the first noisy input
+    (`load_noisy_model`) and kept; only its path is checked here.
     """
 
     def __init__(self, model: str | Path | None = None, *, precision: str | None = None,
-                 threads: int | None = None, device: str = "cpu", engine: str = defaults.ENGINES[0]):
-        from puup.model import Model, default_model_path
+                 threads: int | None = None, device: str = "cpu", engine: str = defaults.ENGINES[0],
+                 noisy_model: str | Path | None = "auto"):
+        from puup.model import Model, check_model_file, default_model_path, default_noisy_model_path
 
         if precision is not None and precision not in defaults.PRECISIONS:
             raise InputError(f"{{precision}} must be one of {', '.join(defaults.PRECISIONS)}, got {precision!r}",
@@ -172,8 +183,17 @@ class Upsampler:
         if threads is not None and (not isinstance(threads, (int, np.integer)) or isinstance(threads, bool) or threads < 1):
             raise InputError(f"{{threads}} must be an integer >= 1, got {threads!r}", params=["threads"])
         # Model checks the precision against the file (and bf16 against the engine and the CPU)
+        if noisy_model is not None and not isinstance(noisy_model, (str, Path)):
+            raise InputError(f"{{noisy_model}} must be a path, 'auto' or None, got {type(noisy_model).__name__}",
+                             params=["noisy_model"])
         self.model = Model(model if model is not None else default_model_path(precision or "fp32"), threads=threads,
                            device=device, engine=engine, precision=precision)
+        if isinstance(noisy_model, str) and noisy_model == "auto":
+            noisy_model = default_noisy_model_path(precision or "fp32") if model is None else None
+        # the noisy model's file (None: never one), and the model once `load_noisy_model` has loaded it
+        self.noisy_model_path = None if noisy_model is None else check_model_file(noisy_model, param="noisy_model")
+        self._noisy_model = None
+        self._load_options = {"threads": threads, "device": device, "engine": engine, "precision": precision}
 
     @property
     def rate(self) -> int:
@@ -184,6 +204,21 @@ class Upsampler:
     def info(self):
         """The model file's metadata (`puup.model.ModelInfo`)."""
         return self.model.info
+
+    def load_noisy_model(self):
+        """The noisy model (`puup.model.Model`), loaded at the first call and kept; None
+        without one. Its errors name ``noisy_model``; its rate is checked by the pipeline."""
+        from puup.model import Model
+
+        if self.noisy_model_path is None:
+            return None
+        if self._noisy_model is None:
+            try:
+                self._noisy_model = Model(self.noisy_model_path, **self._load_options)
+            except InputError as exc:  # Model's errors name {model}: here it is the noisy one
+                raise InputError(exc.template.replace("{model}", "{noisy_model}"),
+                                 params=["noisy_model" if p == "model" else p for p in exc.params]) from None
+        return self._noisy_model
 
     def output_rate(self, *, rate: float | None = None, iters: int | None = None) -> float:
         """The total factor a call with these options gives: ``rate``, or the model's rate ** iters."""
@@ -209,8 +244,9 @@ class Upsampler:
         rate: total factor, any real >= 1 [default: model rate ** iters]; iters: passes,
         each feeding the next [default: the fewest reaching rate]; seed: FPS start points,
         same seed same output bit for bit; refine/spread: the refinement after the network
-        (puup.pipeline.upsample_pass); denoise: "auto" (denoise a noisy input first, as
-        estimated from its own local fits), "off", or a neighbour count (puup.pipeline.upsample_points);
+        (puup.pipeline.upsample_pass); denoise: "auto" (a noisy input, as estimated from its
+        own local fits, goes to the noisy model, or is denoised first without one), "off", or a
+        neighbour count (puup.pipeline.upsample_points);
         carry_attributes: give new points the colours,
         intensity and normals of their nearest input point. on_pass(i, n, n_in) and
         on_batch(done, total) report progress. check_memory: refuse, before any work, a rate
@@ -222,8 +258,10 @@ class Upsampler:
             raise InputError(f"{{spread}} must be an integer >= 0, got {spread!r}", params=["spread"])
         t0 = time.perf_counter()
         cloud = as_point_cloud(data)
+        noisy = self.load_noisy_model if self.noisy_model_path is not None else None
         result = upsample_points(cloud.points, self.model, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread,
-                                 denoise=denoise, on_pass=on_pass, on_batch=on_batch, check_memory=check_memory)
+                                 denoise=denoise, on_pass=on_pass, on_batch=on_batch, check_memory=check_memory,
+                                 noisy_model=noisy)
         attributes = carry(cloud.points, cloud.attributes, result.points) if carry_attributes else {}
         total = rate if rate is not None else result.rate
         return Upsampled(
@@ -231,6 +269,7 @@ class Upsampler:
             time.perf_counter() - t0, self.model.path, self.model.precision, self.model.device, refine, spread,
             noise_ratio=None if result.noise is None else float(result.noise.ratio), denoise_k=result.denoise_k,
             source=getattr(cloud, "source", None), engine=self.model.engine,
+            noisy_model=self.noisy_model_path if result.noisy else None,
         )
 
     def check_output(self, input_path: str | Path, output_path: str | Path | None = None, *, rate: float | None = None,
@@ -305,17 +344,19 @@ def check_upsample_output(input_path: str | Path, output_path: str | Path | None
 
 
 def upsample(data: PointsLike, *, model: str | Path | None = None, precision: str | None = None,
-             threads: int | None = None, device: str = "cpu", engine: str = defaults.ENGINES[0], **options) -> Upsampled:
-    """Upsample one cloud with a fresh `Upsampler` (options as `Upsampler.upsample`).
-    For many clouds build one `Upsampler` and call it, so the model loads once."""
-    return Upsampler(model, precision=precision, threads=threads, device=device, engine=engine).upsample(data, **options)
+             threads: int | None = None, device: str = "cpu", engine: str = defaults.ENGINES[0],
+             noisy_model: str | Path | None = "auto", **options) -> Upsampled:
+    """Upsample one cloud with a fresh `Upsampler` (its model options, then options as
+    `Upsampler.upsample`). For many clouds build one `Upsampler` and call it, so the models load once."""
+    return Upsampler(model, precision=precision, threads=threads, device=device, engine=engine,
+                     noisy_model=noisy_model).upsample(data, **options)
 
 
 def upsample_file(input_path: str | Path, output_path: str | Path | None = None, *, model: str | Path | None = None,
                   precision: str | None = None, threads: int | None = None, device: str = "cpu",
-                  engine: str = defaults.ENGINES[0], **options) -> UpsampledFile:
+                  engine: str = defaults.ENGINES[0], noisy_model: str | Path | None = "auto", **options) -> UpsampledFile:
     """Read, upsample and write one file (options as `Upsampler.upsample_file`)."""
-    up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine)
+    up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine, noisy_model=noisy_model)
     return up.upsample_file(input_path, output_path, **options)
 
 

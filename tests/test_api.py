@@ -178,3 +178,62 @@ def test_docs_api_example_runs(monkeypatch, capsys):
         exec(compile(block, "docs/api.md", "exec"), {})
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("milk_x4.pcd ") and out[-1] == "rate must be a number >= 1, got 0.5"
+
+
+# ----------------------------------------------------------------------------- the noisy model
+
+
+def noisy_sphere(n=1000, sigma=0.03):
+    return sphere(n) + np.random.default_rng(1).normal(0, sigma, (n, 3))
+
+
+def test_upsampler_picks_its_noisy_model(tmp_path):
+    from puup.model import default_noisy_model_path
+
+    assert puup.Upsampler(threads=1).noisy_model_path == default_noisy_model_path()
+    assert puup.Upsampler(threads=1, precision="int8").noisy_model_path == default_noisy_model_path("int8")
+    assert puup.Upsampler(threads=1, noisy_model=None).noisy_model_path is None
+    own = puup.Upsampler(Model().path, threads=1)  # your own model: no bundled noisy model beside it
+    assert own.noisy_model_path is None and own.load_noisy_model() is None
+    given = puup.Upsampler(Model().path, threads=1, noisy_model=str(default_noisy_model_path()))
+    assert given.noisy_model_path == default_noisy_model_path()
+
+
+def test_the_noisy_model_loads_at_the_first_noisy_input_once(monkeypatch):
+    import puup.model
+    from puup.model import default_noisy_model_path
+
+    loaded = []
+
+    class Counted(puup.model.Model):
+        def __init__(self, path, **kw):
+            loaded.append(Path(path))
+            super().__init__(path, **kw)
+
+    up = puup.Upsampler(threads=1)
+    monkeypatch.setattr(puup.model, "Model", Counted)
+    clean = up.upsample(sphere(300))
+    assert clean.noisy_model is None and clean.as_dict()["noisy_model"] is None and loaded == []
+    first, second = up.upsample(noisy_sphere()), up.upsample(noisy_sphere(), seed=1)
+    assert loaded == [default_noisy_model_path()] and up.load_noisy_model() is up.load_noisy_model()
+    assert first.noisy_model == second.noisy_model == default_noisy_model_path()
+    assert first.as_dict()["noisy_model"] == str(default_noisy_model_path()) and first.denoise_k >= 0
+    assert np.array_equal(first.points, upsample_points(noisy_sphere(), up.model, noisy_model=up.load_noisy_model()).points)
+    none = puup.upsample(noisy_sphere(), threads=1, noisy_model=None)
+    assert none.noisy_model is None and none.denoise_k > 0
+    assert np.array_equal(none.points, upsample_points(noisy_sphere(), up.model).points)
+
+
+def test_bad_noisy_models_name_the_parameter(tmp_path):
+    with pytest.raises(puup.InputError, match=r"^noisy_model .*nope.onnx does not exist; check the path$"):
+        puup.Upsampler(threads=1, noisy_model=tmp_path / "nope.onnx")
+    with pytest.raises(puup.InputError, match=r"^noisy_model .* is a folder; give an .onnx model file$"):
+        puup.Upsampler(threads=1, noisy_model=tmp_path)
+    with pytest.raises(puup.InputError, match=r"^noisy_model must be a path, 'auto' or None, got int$"):
+        puup.Upsampler(threads=1, noisy_model=3)
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"not onnx")
+    up = puup.Upsampler(threads=1, noisy_model=broken)  # only its path is checked until a noisy input needs it
+    assert up.upsample(sphere(300)).noisy_model is None
+    with pytest.raises(puup.InputError, match=r"^noisy_model .*broken.onnx is not a loadable ONNX model"):
+        up.upsample(noisy_sphere())

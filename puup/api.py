@@ -208,16 +208,12 @@ class Upsampler:
     def load_noisy_model(self):
         """The noisy model (`puup.model.Model`), loaded at the first call and kept; None
         without one. Its errors name ``noisy_model``; its rate is checked by the pipeline."""
-        from puup.model import Model
+        from puup.model import load_model_as
 
         if self.noisy_model_path is None:
             return None
         if self._noisy_model is None:
-            try:
-                self._noisy_model = Model(self.noisy_model_path, **self._load_options)
-            except InputError as exc:  # Model's errors name {model}: here it is the noisy one
-                raise InputError(exc.template.replace("{model}", "{noisy_model}"),
-                                 params=["noisy_model" if p == "model" else p for p in exc.params]) from None
+            self._noisy_model = load_model_as(self.noisy_model_path, param="noisy_model", **self._load_options)
         return self._noisy_model
 
     def output_rate(self, *, rate: float | None = None, iters: int | None = None) -> float:

@@ -200,7 +200,10 @@ class UpsampleOptions:
     """What `upsample_points` is asked for in every chunk (see its docstring), and the
     inference settings: threads and device, which do not change the output, and the engine
     (puup.model.Model), which changes it within defaults.ENGINE_TOLERANCE and so is part of
-    the resume manifest's arguments, as is the precision (None: the file's own; "bf16": mixed)."""
+    the resume manifest's arguments, as is the precision (None: the file's own; "bf16": mixed).
+    noisy_model: the file of the noise-trained model a chunk whose own input is noisy runs
+    on its first pass (upsample_points' noisy_model; None: never), part of the manifest's
+    arguments like the model; each worker loads it at its first noisy chunk."""
 
     rate: float | None = None
     iters: int | None = None
@@ -214,6 +217,7 @@ class UpsampleOptions:
     device: str = "cpu"
     engine: str = defaults.ENGINES[0]
     precision: str | None = None
+    noisy_model: str | None = None
 
 
 @dataclass(frozen=True)
@@ -246,7 +250,8 @@ class ChunkSpec:
 class ChunkResult(NamedTuple):
     """What a task reports: the part's point count and sha256 (of the file's bytes), the
     input points it saw (core, and core + halo), its seconds (total and writing the part),
-    and the peak resident memory of the process that ran it, read by that process itself."""
+    the peak resident memory of the process that ran it, read by that process itself, and
+    whether its first pass ran the noisy model (UpsampleOptions.noisy_model)."""
 
     chunk_id: int
     count: int
@@ -258,6 +263,7 @@ class ChunkResult(NamedTuple):
     peak_rss_mib: float
     worker: str
     note: str = ""
+    noisy: bool = False
 
 
 def plan_chunks(
@@ -772,13 +778,20 @@ def run_chunk(spec: ChunkSpec) -> ChunkResult:
     rows, is_core = load_chunk(spec)
     points = table_points(rows)
     model = _model(spec.model_path, opts.threads, opts.device, opts.engine, opts.precision)
-    note = ""
+    noisy_model = None
+    if opts.noisy_model is not None:  # loaded (once per process) only when a chunk's input is noisy
+
+        def noisy_model():
+            return _model(opts.noisy_model, opts.threads, opts.device, opts.engine, opts.precision)
+
+    note, noisy = "", False
     try:
-        new = upsample_points(
+        result = upsample_points(
             points, model, rate=opts.rate, iters=opts.iters, seed=opts.seed, refine=opts.refine, spread=opts.spread,
-            denoise=opts.denoise,
-        ).points
-    except InputError as exc:  # --rate and --iters were checked before: the chunk itself cannot be upsampled
+            denoise=opts.denoise, noisy_model=noisy_model,
+        )
+        new, noisy = result.points, result.noisy
+    except InputError as exc:  # --rate, --iters and the noisy model were checked before: the chunk itself cannot be upsampled
         new, note = np.empty((0, 3)), f"not upsampled: {exc}"
     nearest = cKDTree(points).query(new, k=1, workers=opts.threads or -1)[1] if len(new) else np.empty(0, np.int64)
     keep = is_core[nearest]
@@ -793,7 +806,7 @@ def run_chunk(spec: ChunkSpec) -> ChunkResult:
     write_s = time.perf_counter() - t_write
     return ChunkResult(
         spec.chunk_id, len(kept), file_sha256(part), int(is_core.sum()), len(points), time.perf_counter() - t0, write_s,
-        peak_rss_mib(), f"{socket.gethostname()}:{os.getpid()}", note,
+        peak_rss_mib(), f"{socket.gethostname()}:{os.getpid()}", note, noisy,
     )
 
 
@@ -1137,6 +1150,9 @@ class ChunkedResult:
     notes: list[str] = field(default_factory=list)
     # the inference engine of every chunk (`engine` above is where the chunks ran: in-process or a Dask cluster)
     inference_engine: str = defaults.ENGINES[0]
+    # the noise-trained model given (UpsampleOptions.noisy_model), and how many chunks' first pass ran it
+    noisy_model: str | None = None
+    noisy_chunks: int = 0
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -1196,13 +1212,21 @@ def upsample_file_chunked(
         raise InputError(f"output folder {output.parent} does not exist; create it first")
     model = Model(model_path, device=options.device, engine=options.engine, precision=options.precision)
     plan_passes(defaults.MIN_POINTS, model.rate, rate=options.rate, iters=options.iters)  # validates --rate/--iters
+    noisy_stamp = {"noisy_model": None}
+    if options.noisy_model is not None:
+        # loaded here once, so a bad file or rate is an error now, not an empty part in every noisy chunk
+        noisy = check_noisy_model(options.noisy_model, model, options)
+        noisy_stat = Path(noisy.path).stat()
+        noisy_stamp = {"noisy_model": str(Path(noisy.path).resolve()), "noisy_model_size": noisy_stat.st_size,
+                       "noisy_model_mtime_ns": noisy_stat.st_mtime_ns}
+        del noisy
     model_stat = Path(model.path).stat()
     arguments = {
         "chunk_size": chunk_size, "buffer": buffer, "axes": axes, "model": str(Path(model.path).resolve()),
         "model_size": model_stat.st_size, "model_mtime_ns": model_stat.st_mtime_ns, "output_format": part_suffix(output),
         "rate": options.rate, "iters": options.iters, "seed": options.seed, "refine": options.refine,
         "spread": options.spread, "denoise": options.denoise, "xyz_only": options.xyz_only, "engine": options.engine,
-        "precision": options.precision,
+        "precision": options.precision, **noisy_stamp,
         "puup": __version__,
     }  # fmt: skip
     if workers is not None and scheduler is not None:
@@ -1235,6 +1259,7 @@ def upsample_file_chunked(
             nonlocal write_s
             manifest["chunks"][str(result.chunk_id)] = {
                 "count": result.count, "sha256": result.sha256, "part": Path(specs[result.chunk_id].part_path).name,
+                "noisy": result.noisy,
             }  # fmt: skip
             _write_json(work / MANIFEST_NAME, manifest)
             peaks[result.worker] = max(peaks.get(result.worker, 0.0), result.peak_rss_mib)
@@ -1263,8 +1288,20 @@ def upsample_file_chunked(
         axes=axes_name, axes_reason=index.axes_reason, grid_shape=index.grid.shape, index_s=index_s, chunks_s=chunks_s,
         write_s=write_s, merge_s=merged.seconds, seconds=time.perf_counter() - t0,
         engine="in-process" if workers is None and scheduler is None else (f"LocalCluster({workers})" if workers else scheduler),
-        worker_peak_rss_mib=peaks, notes=notes, inference_engine=options.engine,
+        worker_peak_rss_mib=peaks, notes=notes, inference_engine=options.engine, noisy_model=options.noisy_model,
+        noisy_chunks=sum(bool(manifest["chunks"][str(s.chunk_id)].get("noisy")) for s in specs),
     )  # fmt: skip
+
+
+def check_noisy_model(path: str | Path, model, options: UpsampleOptions):
+    """The noisy model ``path`` loaded as the chunks will load it (the options' device, engine
+    and precision), checked against ``model`` (`puup.pipeline.load_noisy_model`); its errors
+    name ``noisy_model``."""
+    from puup.model import load_model_as
+    from puup.pipeline import load_noisy_model
+
+    noisy = load_model_as(path, param="noisy_model", device=options.device, engine=options.engine, precision=options.precision)
+    return load_noisy_model(noisy, model)
 
 
 def _prepare(

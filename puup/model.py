@@ -100,6 +100,16 @@ def check_model_file(path: str | Path, *, param: str = "model") -> Path:
     return path
 
 
+def load_model_as(path: str | Path, *, param: str, **options) -> "Model":
+    """``Model(path, **options)`` for a parameter other than ``model`` (``noisy_model``): its
+    InputErrors name ``param`` where they would name ``model``."""
+    try:
+        return Model(path, **options)
+    except InputError as exc:
+        raise InputError(exc.template.replace("{model}", "{" + param + "}"),
+                         params=[param if p == "model" else p for p in exc.params]) from None
+
+
 def probe_patch(patch_size: int) -> np.ndarray:
     """The patch every model is run on once when it is loaded: ``(1, patch_size, 3) float32``
     points spread evenly over the unit sphere (a Fibonacci lattice), the same every time."""

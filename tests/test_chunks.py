@@ -1094,3 +1094,52 @@ def test_every_chunk_gets_the_denoise_option(tmp_path, cloud_file, tiny_path, mo
     chunks.upsample_file_chunked(cloud_file, tmp_path / "off.ply", model_path=tiny_path, chunk_size=60.0,
                                  options=chunks.UpsampleOptions(denoise="off"))
     assert len(seen) > 1 and set(seen) == {"off"}
+
+
+# ------------------------------------------------------------------ the noisy model
+
+
+def test_noisy_chunks_run_the_noisy_model_and_the_manifest_holds_it(tmp_path, tiny_path):
+    from model_files import repeat_model
+
+    noisy_path = repeat_model(tmp_path / "noisy.onnx")  # x4 like the tiny model; patches of 16
+    points = terrain(1500, 0)
+    points[:, 2] += np.random.default_rng(2).normal(0, 0.6, len(points))
+    src = write_points(tmp_path / "noisy.ply", points)
+    out = tmp_path / "out.ply"
+    with_noisy = UpsampleOptions(noisy_model=str(noisy_path))
+    with pytest.raises(PuupError):
+        run(src, out, tiny_path, options=with_noisy, task=_fail_on(0, []))
+    manifest = json.loads((chunks.work_dir_for(out) / chunks.MANIFEST_NAME).read_text())
+    assert manifest["arguments"]["noisy_model"] == str(noisy_path.resolve())
+    assert manifest["arguments"]["noisy_model_size"] == noisy_path.stat().st_size
+    assert sorted(manifest["chunks"]) == ["1", "2", "3"] and all(e["noisy"] for e in manifest["chunks"].values())
+    with pytest.raises(InputError, match=r"holds a run with other arguments \(noisy_model\); rerun with the same"):
+        run(src, out, tiny_path)
+    result = run(src, out, tiny_path, options=with_noisy)
+    assert result.resumed_chunks == 3 and result.noisy_chunks == 4 and result.noisy_model == str(noisy_path)
+    plain = run(src, tmp_path / "plain.ply", tiny_path)
+    assert plain.noisy_chunks == 0 and plain.noisy_model is None
+    assert plain.output.read_bytes() != out.read_bytes()
+
+
+def test_clean_chunks_never_load_the_noisy_model(tmp_path, cloud_file, tiny_path, reference_run, monkeypatch):
+    from model_files import repeat_model
+
+    noisy_path = str(repeat_model(tmp_path / "noisy.onnx"))
+    chunks._MODELS.clear()
+    result = run(cloud_file, tmp_path / "out.ply", tiny_path, options=UpsampleOptions(noisy_model=noisy_path))
+    assert result.noisy_chunks == 0 and not any(key[0] == noisy_path for key in chunks._MODELS)
+    assert result.output.read_bytes() == reference_run[1]  # the same bytes as without a noisy model
+
+
+def test_a_bad_noisy_model_is_refused_before_any_chunk(tmp_path, cloud_file, tiny_path):
+    from model_files import repeat_model
+
+    out = tmp_path / "out.ply"
+    x2 = repeat_model(tmp_path / "x2.onnx", rate=2)
+    with pytest.raises(InputError, match=r"^noisy_model .*x2.onnx upsamples x2 per pass, but model .* x4"):
+        run(cloud_file, out, tiny_path, options=UpsampleOptions(noisy_model=str(x2)))
+    with pytest.raises(InputError, match=r"^noisy_model .*nope.onnx does not exist; check the path$"):
+        run(cloud_file, out, tiny_path, options=UpsampleOptions(noisy_model=str(tmp_path / "nope.onnx")))
+    assert not out.exists() and not chunks.work_dir_for(out).exists()

@@ -29,7 +29,8 @@ except ImportError:  # pragma: no cover - older typer on the real click
     from click import exceptions as click_errors
 
 # Flags of the library's parameters where the flag is not simply --name-with-dashes.
-FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks", "check_memory=False": "--no-memory-check"}
+FLAG_OF_PARAM = {"output": "-o", "points": "INPUT", "n_disks": "--disks", "check_memory=False": "--no-memory-check",
+                 "noisy_model=None": "--noisy-model none"}
 
 
 def flag_of(param: str) -> str:
@@ -165,6 +166,12 @@ def upsample(
         None, "--model", "-m", help="ONNX model file \\[default: the bundled model].", rich_help_panel=MODEL_PANEL,
         show_default=False,
     ),
+    noisy_model: Optional[str] = typer.Option(
+        None, "--noisy-model", help="ONNX model run instead of --model on the first pass of a noisy input (as --denoise "
+        "auto estimates it), on the raw input or one denoised less; none: --model for every input \\[default: the "
+        "bundled noise-trained model when --model is not given, else none].", rich_help_panel=MODEL_PANEL,
+        show_default=False, metavar="PATH|none",
+    ),
     threads: Optional[int] = typer.Option(
         None, "--threads", "-t", min=1, help="CPU threads of the inference engine \\[default: all cores].",
         rich_help_panel=MODEL_PANEL, show_default=False,
@@ -193,8 +200,9 @@ def upsample(
         rich_help_panel=MODEL_PANEL,
     ),
     denoise: str = typer.Option(
-        "auto", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, move "
-        "it onto wider fits before the network sees it; off; or a neighbour count K to always denoise with K.",
+        "auto", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, run "
+        "--noisy-model on it (denoised first only when very noisy) or, without one, move it onto wider fits before "
+        "the network sees it; off; or a neighbour count K to always denoise with K (both: --model alone).",
         rich_help_panel=MODEL_PANEL,
     ),
     output: Optional[Path] = typer.Option(
@@ -249,7 +257,8 @@ def upsample(
         files = _expand_inputs(inputs)
         if len(files) > 1 or inputs[0].is_dir():
             return _upsample_many(
-                files, output, model=model, precision=precision, threads=threads, device=device, engine=engine, rate=rate, iters=iters,
+                files, output, model=model, noisy_model=_parse_noisy_model(noisy_model), precision=precision, threads=threads,
+                device=device, engine=engine, rate=rate, iters=iters,
                 seed=seed, refine=refine, spread=spread, denoise=denoise, xyz_only=xyz_only, force=force,
                 reconstruct=reconstruct, quiet=quiet, as_json=as_json, memory_check=memory_check,
                 chunked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)),
@@ -261,13 +270,15 @@ def upsample(
         if reconstruct and early is not None:
             _check_upsample_mesh(early, force)
         denoise = _parse_denoise(denoise)
-        up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine)
+        up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine,
+                       noisy_model=_parse_noisy_model(noisy_model))
         from puup.chunks import chunked_mode_note
 
         note = chunked_mode_note(input, asked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)))
         if note is not None:
             return _upsample_chunked(
-                input, output, up.model, note, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread,
+                input, output, up.model, note, noisy_model=up.noisy_model_path, rate=rate, iters=iters, seed=seed,
+                refine=refine, spread=spread,
                 denoise=denoise, threads=threads, xyz_only=xyz_only, force=force, reconstruct=reconstruct, quiet=quiet, as_json=as_json,
                 chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
             )
@@ -294,9 +305,8 @@ def upsample(
                 progress.stop()
         if done.result.dropped_nonfinite and not quiet:
             warn(f"dropped {done.result.dropped_nonfinite:,} points with non-finite coordinates")
-        if done.result.denoise_k and not quiet:
-            say(f"Noisy input (noise ratio {done.result.noise_ratio:.3f}): denoised with {done.result.denoise_k}-neighbour "
-                "fits before upsampling (--denoise off to keep it as it is)")
+        if not quiet and (done.result.denoise_k or done.result.noisy_model is not None):
+            say(_noisy_input_message(done.result))
         if as_json:
             print_json(done.as_dict())
         else:
@@ -311,6 +321,25 @@ def upsample(
                 sys.stdout.write(f"{mesh.path}\n")
             if not quiet:
                 say(mesh.summary())
+
+
+def _noisy_input_message(result) -> str:
+    """The stderr line about a noisy input (`puup.api.Upsampled`): which model ran, whether the
+    input was denoised first, and the flags that turn each off."""
+    head = f"Noisy input (noise ratio {result.noise_ratio:.3f}): "
+    if result.noisy_model is None:
+        return head + f"denoised with {result.denoise_k}-neighbour fits before upsampling (--denoise off to keep it as it is)"
+    first = (f"denoised with {result.denoise_k}-neighbour fits, then upsampled" if result.denoise_k
+             else "upsampled as it is (not denoised)")
+    return (head + f"{first} with the noise-trained model {result.noisy_model.name} "
+            "(--noisy-model none: denoise it for --model instead; --denoise off: neither)")
+
+
+def _parse_noisy_model(text: str | None) -> str | Path | None:
+    """--noisy-model as Upsampler takes it: "auto" when not given, None for none, else a path."""
+    if text is None:
+        return "auto"
+    return None if text.strip().lower() == "none" else Path(text)
 
 
 def _parse_denoise(text: str) -> str | int:
@@ -348,11 +377,13 @@ def _expand_inputs(inputs: list[Path]) -> list[Path]:
     return list(dict.fromkeys(kept))  # each file once, in the order given
 
 
-def _upsample_many(files: list[Path], output: Optional[Path], *, model, precision, threads, device, engine, rate, iters, seed,
-                   refine, spread, denoise, xyz_only, force, reconstruct, quiet, as_json, memory_check, chunked) -> None:
+def _upsample_many(files: list[Path], output: Optional[Path], *, model, noisy_model, precision, threads, device, engine, rate,
+                   iters, seed, refine, spread, denoise, xyz_only, force, reconstruct, quiet, as_json, memory_check,
+                   chunked) -> None:
     """`puup upsample A B ...` or a folder: one Upsampler (one engine session and one
-    warm-up) for every file; each output is written atomically beside its input, or into the
-    folder -o. Every output is checked before any file is read."""
+    warm-up, and the noisy model loaded at the first noisy file) for every file; each output
+    is written atomically beside its input, or into the folder -o. Every output is checked
+    before any file is read."""
     import time
 
     from puup.api import Upsampler, default_output_path
@@ -363,7 +394,7 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, precisio
         raise InputError(f"-o {output} must be an existing folder when upsampling {len(files)} files; create it first")
     denoise = _parse_denoise(denoise)
     t0 = time.perf_counter()
-    up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine)
+    up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine, noisy_model=noisy_model)
     total = up.output_rate(rate=rate, iters=iters)
     outs = [up.check_output(f, None if output is None else output / default_output_path(f, total).name, rate=rate,
                             iters=iters, force=force) for f in files]
@@ -402,11 +433,15 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, precisio
         print_json({"files": summaries, "seconds": seconds})
     if not quiet:
         points = sum(s["output_points"] for s in summaries)
-        say(f"Wrote {len(written)} files ({points:,} points; {seconds:.1f} s, {seconds / len(written):.2f} s per file)")
+        noisy = sum(s["noisy_model"] is not None for s in summaries)
+        also = (f"; {noisy} noisy, upsampled with the noise-trained model {up.noisy_model_path.name} (--noisy-model none "
+                "to denoise them for --model instead)") if noisy else ""
+        say(f"Wrote {len(written)} files ({points:,} points; {seconds:.1f} s, {seconds / len(written):.2f} s per file{also})")
 
 
-def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, rate, iters, seed, refine, spread, denoise,
-                      threads, xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers, scheduler) -> None:
+def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, noisy_model, rate, iters, seed, refine, spread,
+                      denoise, threads, xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers,
+                      scheduler) -> None:
     """`puup upsample` in chunks (puup.chunks): notes and a progress bar of chunks on stderr, the path or JSON on stdout."""
     from puup.chunks import UpsampleOptions, upsample_file_chunked
 
@@ -430,7 +465,8 @@ def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, ra
             (progress.console if progress is not None else err_console).print(escape(message), soft_wrap=True)
 
     options = UpsampleOptions(rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, denoise=denoise,
-                              xyz_only=xyz_only, threads=threads, device=net.device, engine=net.engine, precision=net.precision)
+                              xyz_only=xyz_only, threads=threads, device=net.device, engine=net.engine, precision=net.precision,
+                              noisy_model=None if noisy_model is None else str(noisy_model))
     try:
         result = upsample_file_chunked(
             input, out_path, model_path=net.path, chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
@@ -447,6 +483,8 @@ def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, ra
         for line in result.notes:
             warn(line)
         resumed = f", {result.resumed_chunks} resumed" if result.resumed_chunks else ""
+        if result.noisy_chunks:
+            resumed += f", {result.noisy_chunks} noisy: the noise-trained model {Path(result.noisy_model).name}"
         say(
             f"Wrote {result.output} ({result.output_points:,} points = x{result.output_points / result.input_points:.3g} of "
             f"{result.input_points:,}; {result.chunks} chunks{resumed}, {result.engine}; {result.seconds:.1f} s)"

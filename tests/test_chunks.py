@@ -1143,3 +1143,20 @@ def test_a_bad_noisy_model_is_refused_before_any_chunk(tmp_path, cloud_file, tin
     with pytest.raises(InputError, match=r"^noisy_model .*nope.onnx does not exist; check the path$"):
         run(cloud_file, out, tiny_path, options=UpsampleOptions(noisy_model=str(tmp_path / "nope.onnx")))
     assert not out.exists() and not chunks.work_dir_for(out).exists()
+
+
+def test_cli_chunked_run_with_a_noisy_model(tmp_path, tiny_path):
+    from model_files import repeat_model
+
+    noisy_path = repeat_model(tmp_path / "noisy.onnx")
+    points = terrain(1500, 0)
+    points[:, 2] += np.random.default_rng(2).normal(0, 0.6, len(points))
+    src = write_points(tmp_path / "noisy.ply", points)
+    res = invoke(src, "-m", tiny_path, "--noisy-model", noisy_path, "--chunk-size", 50, "--buffer", 20, "-o",
+                 tmp_path / "o.ply", "--json")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["noisy_model"] == str(noisy_path) and summary["noisy_chunks"] == summary["chunks"] == 4
+    assert "4 chunks, 4 noisy: the noise-trained model noisy.onnx" in " ".join(res.stderr.split())
+    res = invoke(src, "-m", tiny_path, "--noisy-model", tmp_path / "nope.onnx", "--chunk-size", 50, "-o", tmp_path / "p.ply")
+    assert res.exit_code == 2 and res.stderr.strip() == f"Error: --noisy-model {tmp_path / 'nope.onnx'} does not exist; check the path"

@@ -312,3 +312,86 @@ def test_several_inputs_errors(tmp_path, extra, message):
 def test_empty_folder_is_one_line(tmp_path):
     res = runner.invoke(app, ["upsample", str(tmp_path)])
     assert res.exit_code == 2 and res.stderr.strip().startswith(f"Error: folder {tmp_path} has no point files (")
+
+
+# ----------------------------------------------------------------------------- --noisy-model
+
+
+@pytest.fixture
+def noisy_cloud(tmp_path):
+    return write_xyz(tmp_path / "noisy.xyz", sphere(1000) + np.random.default_rng(1).normal(0, 0.03, (1000, 3)))
+
+
+def test_noisy_input_runs_the_noise_trained_model_unless_none(noisy_cloud, tmp_path):
+    from puup.model import default_model_path, default_noisy_model_path
+
+    res = runner.invoke(app, ["upsample", str(noisy_cloud), "-o", str(tmp_path / "a.xyz"), "--json"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["noisy_model"] == str(default_noisy_model_path()) and summary["noise_ratio"] > 0.04
+    line = " ".join(res.stderr.split())
+    assert line.startswith(f"Noisy input (noise ratio {summary['noise_ratio']:.3f}): ")
+    assert (("upsampled as it is (not denoised)" in line) == (summary["denoise_k"] == 0))
+    assert ("with the noise-trained model punet_x4_noisy.onnx (--noisy-model none: denoise it for --model instead; "
+            "--denoise off: neither)") in line
+    for i, args in enumerate((["--noisy-model", "none"], ["--noisy-model", "None", "--model", str(default_model_path())],
+                              ["--model", str(default_model_path())])):  # your own --model: no bundled noisy model
+        out = tmp_path / f"{i}.xyz"
+        res = runner.invoke(app, ["upsample", str(noisy_cloud), "-o", str(out), "--json", *args])
+        assert res.exit_code == 0, res.stderr
+        summary = json.loads(res.stdout)
+        assert summary["noisy_model"] is None and summary["denoise_k"] > 0
+        assert f"denoised with {summary['denoise_k']}-neighbour fits before upsampling" in res.stderr
+    assert (tmp_path / "0.xyz").read_bytes() == (tmp_path / "2.xyz").read_bytes() != (tmp_path / "a.xyz").read_bytes()
+
+
+def test_clean_input_says_nothing_about_noise(cloud, tmp_path):
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path / "c.xyz"), "--json"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["noisy_model"] is None and "Noisy input" not in res.stderr
+
+
+def test_bad_noisy_models_exit_2_one_line(noisy_cloud, tmp_path):
+    from model_files import repeat_model
+
+    out = tmp_path / "o.xyz"
+    cases = [
+        (tmp_path / "nope.onnx", f"Error: --noisy-model {tmp_path / 'nope.onnx'} does not exist; check the path"),
+        (tmp_path, f"Error: --noisy-model {tmp_path} is a folder; give an .onnx model file"),
+    ]
+    for path, message in cases:
+        res = runner.invoke(app, ["upsample", str(noisy_cloud), "-o", str(out), "--noisy-model", str(path)])
+        assert res.exit_code == 2 and res.stderr.strip() == message
+    broken = write_text(tmp_path / "broken.onnx", "not onnx")
+    res = runner.invoke(app, ["upsample", str(noisy_cloud), "-o", str(out), "--noisy-model", str(broken)])
+    assert res.exit_code == 2 and res.stderr.strip().startswith(f"Error: --noisy-model {broken} is not a loadable ONNX model (")
+    x2 = repeat_model(tmp_path / "x2.onnx", rate=2, patch_size=256)
+    res = runner.invoke(app, ["upsample", str(noisy_cloud), "-o", str(out), "--noisy-model", str(x2)])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert (f"Error: --noisy-model {x2} upsamples x2 per pass, but --model " in res.stderr
+            and "x4; give a noise-trained model of the same rate, or --noisy-model none to run the model alone" in res.stderr)
+    assert not out.exists()
+
+
+def test_several_inputs_load_the_noisy_model_once(tmp_path, monkeypatch):
+    import puup.model
+    from puup.model import default_noisy_model_path
+
+    src = tmp_path / "scans"
+    src.mkdir()
+    write_xyz(src / "a_clean.xyz", sphere(300))
+    for name in ("b_noisy", "c_noisy"):
+        write_xyz(src / f"{name}.xyz", sphere(1000) + np.random.default_rng(1).normal(0, 0.03, (1000, 3)))
+    loaded = []
+
+    class Counted(puup.model.Model):
+        def __init__(self, path=None, **kw):
+            loaded.append(path)
+            super().__init__(path, **kw)
+
+    monkeypatch.setattr(puup.model, "Model", Counted)
+    res = runner.invoke(app, ["upsample", str(src), "--json"])
+    assert res.exit_code == 0, res.stderr
+    files = json.loads(res.stdout)["files"]
+    assert [f["noisy_model"] for f in files] == [None, str(default_noisy_model_path()), str(default_noisy_model_path())]
+    assert [p for p in loaded if p == default_noisy_model_path()] == [default_noisy_model_path()]
+    assert "2 noisy, upsampled with the noise-trained model punet_x4_noisy.onnx (--noisy-model none" in " ".join(res.stderr.split())

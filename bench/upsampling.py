@@ -123,15 +123,20 @@ def floor_sample(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, in
 # ----------------------------------------------------------------------------- methods
 
 
-def make_methods(model, seed: int, *, int8_model=None, bf16_model=None) -> dict:
+def make_methods(model, seed: int, *, int8_model=None, bf16_model=None, noisy_models=None) -> dict:
     """Method name -> ``f(points (N, 3) float64, n_out) -> (n_out, 3)``; None where the
     method cannot run here (EAR without the ``cgal`` package, int8 without its model, bf16
-    without openvino or a CPU with bfloat16 instructions)."""
+    without openvino or a CPU with bfloat16 instructions). noisy_models: ``{"fp32", "int8",
+    "bf16"}`` -> zero-argument loaders of the noisy model (`upsample_points(noisy_model=...)`)
+    of each precision, or None for none."""
     from puup.pipeline import upsample_points
 
-    def puup_with(net, refine, spread=defaults.SPREAD_ITERS):
+    noisy_models = noisy_models or {}
+
+    def puup_with(net, refine, spread=defaults.SPREAD_ITERS, precision="fp32"):
         def run(points, n_out):
-            out = upsample_points(points, net, rate=n_out / len(points), seed=seed, refine=refine, spread=spread).points
+            out = upsample_points(points, net, rate=n_out / len(points), seed=seed, refine=refine, spread=spread,
+                                  noisy_model=noisy_models.get(precision)).points
             if len(out) != n_out:
                 raise RuntimeError(f"puup returned {len(out)} points, expected {n_out}")
             return np.asarray(out, dtype=np.float64)
@@ -150,8 +155,8 @@ def make_methods(model, seed: int, *, int8_model=None, bf16_model=None) -> dict:
         "puup": puup_with(model, True),
         "puup no-spread": puup_with(model, True, spread=0),
         "puup no-refine": puup_with(model, False),
-        "puup int8": puup_with(int8_model, True) if int8_model is not None else None,
-        "puup bf16": puup_with(bf16_model, True) if bf16_model is not None else None,
+        "puup int8": puup_with(int8_model, True, precision="int8") if int8_model is not None else None,
+        "puup bf16": puup_with(bf16_model, True, precision="bf16") if bf16_model is not None else None,
     }
 
 
@@ -318,11 +323,16 @@ def markdown_section(results: dict, config: dict) -> str:
         f"sharpness angle {b.EAR_SHARPNESS_ANGLE:g}°, edge sensitivity {b.EAR_EDGE_SENSITIVITY:g}, neighbour radius "
         f"{b.EAR_RADIUS_SPACINGS:g} x CGAL's average spacing ({b.EAR_SPACING_NEIGHBOURS} neighbours), asked for 4 N "
         "points and trimmed to exactly 4 N by farthest point sampling.",
-        f"- **puup**: `upsample_points(points, Model('{config['model']}'), rate=4)` "
-        f"(sha256 {config['model_sha256'][:12]}; onnxruntime threads: {config['threads'] or 'default'}): the network, "
+        f"- **puup**: `upsample_points(points, Model('{config['model']}'), rate=4"
+        + (f", noisy_model=Model('{config['noisy_model']}'))` (sha256 {config['model_sha256'][:12]} and "
+           f"{config['noisy_model_sha256'][:12]}" if config.get("noisy_model") else f")` (sha256 {config['model_sha256'][:12]}")
+        + f"; onnxruntime threads: {config['threads'] or 'default'}): the network, "
         f"then the refinement `puup upsample` runs by default: {defaults.SPREAD_ITERS} iterations of spreading "
         "(`puup.refine.spread_points`), the surface projection (`project_to_surface`) and the clamp to the input's "
-        "extent (`clamp_to_inputs`).",
+        "extent (`clamp_to_inputs`)"
+        + (". A noisy input (noise ratio above NOISE_THRESHOLD) is denoised with the noisy schedule and its network "
+           "pass runs the noise-trained model, as `puup upsample` does; a clean one runs the first model alone."
+           if config.get("noisy_model") else "; noisy input is denoised first and runs the same model (no noisy model)."),
         "- **puup no-spread**: the same without the spreading (`spread=0`, `--spread 0`): projection and clamp only.",
         "- **puup no-refine**: the network alone (`refine=False`, `--no-refine`).",
         f"- **puup int8**: the default pipeline with the int8 copy `{config['int8_model']}` (`--precision int8`).",
@@ -361,6 +371,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         "bounding-box diagonal, comma-separated), e.g. 0.005,0.01")
     add("--model", type=Path, help="puup model file (default: the bundled model)")
     add("--int8-model", type=Path, help="int8 copy for the 'puup int8' row (default: MODEL_int8.onnx beside --model)")
+    add("--noisy-model", help="model run on noisy input, as `puup upsample --noisy-model` (default: the bundled "
+        "noise-trained model without --model, none with it; 'none': never; its int8 copy for the 'puup int8' row)")
     add("--disks", type=int, default=defaults.NUC_DISKS, help=f"NUC disks per shape (default {defaults.NUC_DISKS})")
     add("--protocols", default="A,B", help="protocols to run: A (2048 -> 8192), B (5000 -> 20000); default A,B")
     add("--methods", help=f"comma-separated subset of {','.join(METHODS)}; default: all")
@@ -396,7 +408,7 @@ def _subset(text: str | None, known, option: str) -> list:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from puup.model import Model, default_model_path, int8_model_path
+    from puup.model import Model, default_model_path, default_noisy_model_path, int8_model_path
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
@@ -418,8 +430,25 @@ def main(argv=None) -> int:
             bf16_model = Model(model_path, threads=args.threads or None, engine="openvino", precision="bf16")
         except InputError as exc:  # openvino missing, or no bfloat16 instructions on this CPU
             log(f"puup bf16: {exc}; its rows are n/a")
-    methods = {k: v for k, v in make_methods(model, args.seed, int8_model=int8_model, bf16_model=bf16_model).items()
-               if k in method_names}
+    noisy_path = (None if args.model is not None else default_noisy_model_path()) if args.noisy_model is None else (
+        None if args.noisy_model.strip().lower() == "none" else Path(args.noisy_model))
+    if noisy_path is not None and not noisy_path.is_file():
+        fail(f"--noisy-model {noisy_path} does not exist; check the path, or give --noisy-model none")
+    noisy_models = {}
+    if noisy_path is not None:
+        loaded = {}
+
+        def loader(key, path, **options):
+            def load():
+                if key not in loaded:
+                    loaded[key] = Model(path, threads=args.threads or None, **options)
+                return loaded[key]
+            return load
+
+        noisy_models = {"fp32": loader("fp32", noisy_path), "int8": loader("int8", int8_model_path(noisy_path)),
+                        "bf16": loader("bf16", noisy_path, engine="openvino", precision="bf16")}
+    methods = {k: v for k, v in make_methods(model, args.seed, int8_model=int8_model, bf16_model=bf16_model,
+                                             noisy_models=noisy_models).items() if k in method_names}
     if "puup int8" in methods and methods["puup int8"] is None:
         log(f"puup int8: {int8_path} does not exist (python -m export.quantize MODEL); its rows are n/a")
     if "EAR" in methods and methods["EAR"] is None:
@@ -439,6 +468,8 @@ def main(argv=None) -> int:
         "disks": args.disks,
         "model": _shown_path(model_path),
         "int8_model": _shown_path(int8_path),
+        "noisy_model": _shown_path(noisy_path) if noisy_path is not None else None,
+        "noisy_model_sha256": hashlib.sha256(noisy_path.read_bytes()).hexdigest() if noisy_path is not None else "",
         "model_sha256": hashlib.sha256(Path(model_path).read_bytes()).hexdigest() if Path(model_path).is_file() else "",
         "threads": args.threads,
         "cgal": _version("cgal"),

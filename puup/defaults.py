@@ -52,12 +52,18 @@ NOISE_THRESHOLD = 0.04
 DENOISE_SCALE = 300.0
 DENOISE_MIN_NEIGHBOURS = 12
 DENOISE_MAX_NEIGHBOURS = 64
-# With the noise-trained model (NOISY_MODEL_NAME, run on input above NOISE_THRESHOLD): noise ratio above which the
-# input is still denoised before that model sees it (below it, the model gets the raw input), and the scale of that
-# denoising fit's neighbours (k = NOISY_DENOISE_SCALE x ratio, clipped to [DENOISE_MIN, DENOISE_MAX]_NEIGHBOURS).
-# TO BE SET BY MEASUREMENT: both values are placeholders until the final noisy model's weights are measured.
-NOISY_DENOISE_THRESHOLD = 0.08
-NOISY_DENOISE_SCALE = 300.0
+# With the noise-trained model (NOISY_MODEL_NAME, run on input above NOISE_THRESHOLD) the input is still denoised
+# first, with NOISY_DENOISE_SCALE x the noise ratio neighbours clipped to [MIN, MAX] (2.5 x the clean model's: that
+# model undoes the rest), moves of at most NOISY_DENOISE_MOVE_SIGMAS and the residual gate DENOISE_RESIDUAL_SIGMAS.
+# Chosen on ten train meshes and the six val meshes, 2048 -> 8192 (docs/benchmarks.md, "The noise-trained model"),
+# CD x1e-3 train / val at 0.5 % and 1 % (clean model after today's denoising: 0.718 / 0.895, 1.046 / 1.497):
+# no denoising 0.593 / -, 1.552 / -; 2 x the neighbours 0.659 / 0.650, 0.904 / 1.303; 2.5 x 0.609 / 0.637,
+# 0.912 / 1.251 (best over both splits and levels); moves capped at 1 sigma 0.634 / 0.759, 0.920 / 2.528 and at
+# 0.5 sigma with 3 x (better uniformity at 0.5 %) 0.554 / 0.959, 1.280 / 3.292: 1 % needs the full moves.
+NOISY_DENOISE_SCALE = 750.0
+NOISY_DENOISE_MIN_NEIGHBOURS = 30
+NOISY_DENOISE_MAX_NEIGHBOURS = 160
+NOISY_DENOISE_MOVE_SIGMAS = 2.0
 # Largest move of a denoised point, in estimated noise sigmas: a fit across a thin part cannot drag points far.
 # Weighted RMS residual of the denoising fit, in noise sigmas, above which a point stays: its neighbours are more
 # than one noisy sheet (thin parts, creases). Chosen together on the six train meshes above plus four hard ones

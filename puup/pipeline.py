@@ -273,8 +273,8 @@ def upsample_points(
     zero-argument callable returning one (called only when an input needs it, so it loads
     lazily), or None. Under denoise="auto" only, when the input is noisy (its
     refine.denoise_neighbours k is above 0) and noisy_model is given, the first pass runs
-    noisy_model on the input denoised only with refine.noisy_denoise_neighbours' k (0: the
-    raw input); later passes see puup's own output and run `model`. Its rate must be
+    noisy_model on the input denoised with refine.noisy_denoise_neighbours' k and moves of
+    at most defaults.NOISY_DENOISE_MOVE_SIGMAS noise sigmas; later passes see puup's own output and run `model`. Its rate must be
     `model`'s (InputError when it is loaded). Without it, or with denoise "off" or an int,
     the output is the same bit for bit as with noisy_model=None. on_pass(i, n_passes, n_patches_estimate)
     announces each pass. check_memory: before the first pass, refuse work whose memory
@@ -305,12 +305,14 @@ def upsample_points(
         t0 = time.perf_counter()
         result.noise = estimate_noise(points)
         result.denoise_k = denoise_neighbours(result.noise) if denoise == "auto" else int(denoise)
+        move_sigmas = defaults.DENOISE_MOVE_SIGMAS
         if denoise == "auto" and result.denoise_k and noisy_model is not None:
             first_model = load_noisy_model(noisy_model, model)
             result.noisy = True
             result.denoise_k = noisy_denoise_neighbours(result.noise)
+            move_sigmas = defaults.NOISY_DENOISE_MOVE_SIGMAS
         if result.denoise_k:
-            current = denoise_points(points, k=min(result.denoise_k, n - 1), sigma=result.noise.sigma)
+            current = denoise_points(points, k=min(result.denoise_k, n - 1), sigma=result.noise.sigma, move_sigmas=move_sigmas)
         result.denoise_s = time.perf_counter() - t0
     for i, plan in enumerate(plans):
         if on_pass is not None:

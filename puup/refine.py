@@ -434,13 +434,13 @@ def denoise_neighbours(noise: NoiseEstimate) -> int:
 
 def noisy_denoise_neighbours(noise: NoiseEstimate) -> int:
     """How many neighbours `denoise_points` fits to before the noise-trained model
-    (defaults.NOISY_MODEL_NAME) sees a noisy cloud: 0 (the raw cloud: that model was trained
-    on noisy patches) up to ``NOISY_DENOISE_THRESHOLD``, then ``NOISY_DENOISE_SCALE x ratio``
-    within ``[DENOISE_MIN_NEIGHBOURS, DENOISE_MAX_NEIGHBOURS]``."""
-    if not noise.ratio > defaults.NOISY_DENOISE_THRESHOLD:
+    (defaults.NOISY_MODEL_NAME) sees a noisy cloud: 0 (not noisy) up to ``NOISE_THRESHOLD``,
+    then ``NOISY_DENOISE_SCALE x ratio`` within ``[NOISY_DENOISE_MIN_NEIGHBOURS,
+    NOISY_DENOISE_MAX_NEIGHBOURS]``; its moves are capped at ``NOISY_DENOISE_MOVE_SIGMAS``."""
+    if not noise.ratio > defaults.NOISE_THRESHOLD:
         return 0
-    return int(np.clip(round(defaults.NOISY_DENOISE_SCALE * noise.ratio), defaults.DENOISE_MIN_NEIGHBOURS,
-                       defaults.DENOISE_MAX_NEIGHBOURS))
+    return int(np.clip(round(defaults.NOISY_DENOISE_SCALE * noise.ratio), defaults.NOISY_DENOISE_MIN_NEIGHBOURS,
+                       defaults.NOISY_DENOISE_MAX_NEIGHBOURS))
 
 
 def denoise_points(

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from puup import defaults
 from puup.errors import InputError
 from puup.model import Model
 from puup.pipeline import plan_passes, upsample_points
@@ -261,6 +262,27 @@ def test_without_a_noisy_model_the_output_is_the_old_pipeline_bit_for_bit(bundle
         given = upsample_points(noisy, net, denoise=denoise, noisy_model=spy)
         assert not given.noisy and spy.batches == 0
         assert np.array_equal(given.points, upsample_points(noisy, net, denoise=denoise).points)
+
+
+def test_the_noisy_path_is_its_denoising_then_the_noisy_model_by_hand(bundled_pair):
+    # what bench/noise_stages.py and the benchmark's notes compose by hand: the noisy schedule's k, its move cap,
+    # then one pass of the noise-trained model
+    from puup.pipeline import upsample_pass
+    from puup.refine import denoise_points, estimate_noise, noisy_denoise_neighbours
+
+    net, noisy_net = bundled_pair
+    _, noisy = noisy_sphere(1000, sigma=0.03)
+    noise = estimate_noise(noisy)
+    k = noisy_denoise_neighbours(noise)
+    assert defaults.NOISY_DENOISE_MIN_NEIGHBOURS <= k <= defaults.NOISY_DENOISE_MAX_NEIGHBOURS
+    denoised = denoise_points(noisy, k=k, sigma=noise.sigma, move_sigmas=defaults.NOISY_DENOISE_MOVE_SIGMAS)
+    moved = np.linalg.norm(denoised - noisy, axis=1)
+    assert moved.max() <= defaults.NOISY_DENOISE_MOVE_SIGMAS * noise.sigma * (1 + 1e-9) and moved.mean() > 0
+    start = int(np.random.default_rng(0).integers(len(denoised)))
+    want = upsample_pass(denoised, noisy_net, 4 * len(noisy), start=start)[0]
+    got = upsample_points(noisy, net, noisy_model=noisy_net)
+    assert got.noisy and got.denoise_k == k
+    np.testing.assert_array_equal(got.points, want)
 
 
 def test_the_noisy_model_loads_lazily_and_runs_the_first_pass_only(tmp_path):

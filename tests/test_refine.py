@@ -258,27 +258,26 @@ def test_denoise_neighbours_grows_with_the_noise():
 
 
 def test_noisy_denoise_neighbours_hand_computed(monkeypatch):
-    # pinned schedule (the defaults are placeholders until measured): 0 up to the threshold, then scale x ratio clipped
+    # pinned schedule: 0 up to the noise threshold (not noisy), then scale x ratio clipped to the noisy range
     from puup import defaults
     from puup.refine import NoiseEstimate, noisy_denoise_neighbours
 
-    monkeypatch.setattr(defaults, "NOISY_DENOISE_THRESHOLD", 0.08)
-    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 300.0)
+    monkeypatch.setattr(defaults, "NOISE_THRESHOLD", 0.04)
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 750.0)
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_MIN_NEIGHBOURS", 30)
+    monkeypatch.setattr(defaults, "NOISY_DENOISE_MAX_NEIGHBOURS", 160)
     k = lambda ratio: noisy_denoise_neighbours(NoiseEstimate(ratio, 1.0, 1.0))  # noqa: E731
-    assert [k(0.0), k(0.06), k(0.08)] == [0, 0, 0]  # the noise-trained model gets the raw input
-    assert k(0.0801) == 24 and k(0.1) == 30 and k(0.15) == 45
-    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 10.0)
-    assert k(0.1) == defaults.DENOISE_MIN_NEIGHBOURS and k(0.09) == defaults.DENOISE_MIN_NEIGHBOURS
-    monkeypatch.setattr(defaults, "NOISY_DENOISE_SCALE", 1000.0)
-    assert k(0.1) == defaults.DENOISE_MAX_NEIGHBOURS
+    assert [k(0.0), k(0.02), k(0.04)] == [0, 0, 0]  # not noisy: the default model, no denoising
+    assert k(0.0401) == 30 and k(0.05) == 38 and k(0.1) == 75 and k(0.2) == 150  # 750 x 0.05 = 37.5 rounds to the even 38
+    assert k(0.3) == 160 and k(5.0) == 160
 
 
 def test_noisy_denoise_neighbours_with_the_defaults_is_a_schedule():
-    # whatever the measured values: 0 at and below the threshold, then non-decreasing within the clip range
+    # whatever the measured values: 0 at and below the noise threshold, then non-decreasing within the clip range
     from puup import defaults
     from puup.refine import NoiseEstimate, noisy_denoise_neighbours
 
-    t = defaults.NOISY_DENOISE_THRESHOLD
+    t = defaults.NOISE_THRESHOLD
     assert noisy_denoise_neighbours(NoiseEstimate(t, 1.0, 1.0)) == 0
     ks = [noisy_denoise_neighbours(NoiseEstimate(t + d, 1.0, 1.0)) for d in (1e-6, 0.01, 0.05, 0.2, 1.0)]
-    assert ks == sorted(ks) and all(defaults.DENOISE_MIN_NEIGHBOURS <= k <= defaults.DENOISE_MAX_NEIGHBOURS for k in ks)
+    assert ks == sorted(ks) and all(defaults.NOISY_DENOISE_MIN_NEIGHBOURS <= k <= defaults.NOISY_DENOISE_MAX_NEIGHBOURS for k in ks)

@@ -63,6 +63,7 @@ class Upsampled:
     source: Any = field(default=None, repr=False)
     engine: str = defaults.ENGINES[0]
     noisy_model: Path | None = None
+    noise_coherence: float | None = None
 
     def to_open3d(self):
         """The points (and colours and normals, if carried) as an ``open3d.geometry.PointCloud``."""
@@ -82,7 +83,7 @@ class Upsampled:
             "input_points": self.input_points, "dropped_nonfinite": self.dropped_nonfinite,
             "output_points": len(self.points), "rate": self.rate, "model": str(self.model), "precision": self.precision,
             "refine": self.refine, "spread": self.spread if self.refine else 0, "device": self.device, "engine": self.engine,
-            "noise_ratio": self.noise_ratio, "denoise_k": self.denoise_k,
+            "noise_ratio": self.noise_ratio, "noise_coherence": self.noise_coherence, "denoise_k": self.denoise_k,
             "noisy_model": None if self.noisy_model is None else str(self.noisy_model),
             "seconds": self.seconds, "passes": [vars(p) for p in self.passes], "attributes": sorted(self.attributes),
         }  # fmt: skip
@@ -266,6 +267,7 @@ class Upsampler:
             noise_ratio=None if result.noise is None else float(result.noise.ratio), denoise_k=result.denoise_k,
             source=getattr(cloud, "source", None), engine=self.model.engine,
             noisy_model=self.noisy_model_path if result.noisy else None,
+            noise_coherence=None if result.noise is None else float(result.noise.coherence),
         )
 
     def check_output(self, input_path: str | Path, output_path: str | Path | None = None, *, rate: float | None = None,

@@ -43,9 +43,18 @@ NOISE_QUANTILE = 0.1
 # The 10th percentile of |N(0, sigma^2)| in units of sigma: turns that quantile into a noise sigma.
 NOISE_QUANTILE_PER_SIGMA = 0.126
 # Noise ratio (that quantile / median spacing) above which the input is denoised before the network sees it.
-# Train meshes, 2048 Poisson-disk points: clean 0.000-0.007 (turbine 0.031), 0.25 % noise 0.02-0.04 (0.10),
-# 0.5 % 0.04-0.09, 1 % 0.08-0.13. Real scans: bunny 0.004, autzen 0.013, table scene 0.009, hippo 0.026, milk 0.040.
+# Train meshes, 2048 Poisson-disk points: clean 0.000-0.023 for 39 of the 42 (cheese 0.172, plate_holes and
+# round 0.125: see NOISE_MAX_COHERENCE), 0.25 % noise 0.02-0.04 (0.10), 0.5 % 0.04-0.12, 1 % 0.08-0.15. Real scans: bunny 0.004, autzen 0.013, table scene 0.009, hippo 0.026, milk 0.040.
 NOISE_THRESHOLD = 0.04
+# A cloud above NOISE_THRESHOLD is still treated as clean when its neighbours' moves onto their fits go the same
+# way: median over sampled points of the mean cosine with their COHERENCE_NEIGHBOURS nearest points' moves above
+# NOISE_MAX_COHERENCE (refine.NoiseEstimate.coherence). Clean samples of thin-walled or many-edged CAD meshes reach
+# the ratio threshold (train, 2048 points: cheese 0.172, plate_holes 0.125, round 0.125) and denoising them ruined
+# them (CD x1e-3 cheese 1.24 -> 3.64, plate_holes 0.27 -> 2.45). Coherence on train, all 42 meshes at 0 / 0.5 / 1 %
+# noise: cheese and plate_holes 0.47-0.56 at every level (where no denoising was also 2-3x better in CD); every
+# other input 0.35 or less (turbine 0.35, sword 0.33); val at most 0.42 (idler_riser at 1 %), so val is unchanged.
+COHERENCE_NEIGHBOURS = 12
+NOISE_MAX_COHERENCE = 0.45
 # Neighbours of the denoising fit: DENOISE_SCALE x the noise ratio, clipped to [MIN, MAX]. Chosen on 6 train
 # meshes (every 4th from the second), 2048 -> 8192 (docs/benchmarks.md): CD x1e-3 at 0.5 % / 1 % noise
 # 0.428 / 0.660 at scale 200, 0.344 / 0.613 at 300, 0.401 / 0.671 at 450 (no denoising: 0.444 / 1.165).

@@ -266,8 +266,8 @@ def upsample_points(
 
     seed picks the first FPS seed of each pass, so the same input, seed and model give
     the same output bit for bit. refine, spread: see upsample_pass. denoise: "auto"
-    estimates the input's noise (refine.estimate_noise) and, above
-    defaults.NOISE_THRESHOLD, moves the input onto wider local fits first
+    estimates the input's noise (refine.estimate_noise) and, when refine.is_noisy says
+    it is noisy (ratio above defaults.NOISE_THRESHOLD, moves not coherent), moves the input onto wider local fits first
     (refine.denoise_points with refine.denoise_neighbours' k); "off" never; an int k
     always denoises with k neighbours. noisy_model: a model trained on noisy patches, or a
     zero-argument callable returning one (called only when an input needs it, so it loads

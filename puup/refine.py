@@ -362,14 +362,19 @@ class NoiseEstimate(NamedTuple):
 
     ratio: the ``NOISE_QUANTILE`` quantile of the points' distances to quadrics fitted to
     their neighbours, over the median nearest-neighbour spacing (clean mesh samples:
-    0.00-0.03; 0.5 % noise of the bounding-box diagonal on 2,048 points: 0.04-0.09).
+    0.00-0.03; 0.5 % noise of the bounding-box diagonal on 2,048 points: 0.04-0.12).
     sigma: the noise's standard deviation that quantile implies for Gaussian noise, in
     the cloud's units. spacing: the median nearest-neighbour distance, in its units.
+    coherence: for a ratio above ``NOISE_THRESHOLD``, how much neighbouring points' moves
+    onto their wider fits point the same way (`move_coherence`; 0 below the threshold, where
+    it is not computed): noise moves neighbours independently (about 0), while thin walls
+    and sharp edges, which also raise the ratio, move them together.
     """
 
     ratio: float
     sigma: float
     spacing: float
+    coherence: float = 0.0
 
 
 def _fit_offsets(queries: np.ndarray, points: np.ndarray, tree, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -378,6 +383,40 @@ def _fit_offsets(queries: np.ndarray, points: np.ndarray, tree, k: int) -> tuple
     d, i = tree.query(queries, k=k + 1, workers=1)
     fitted = _quadric_projection(queries, points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=np.inf, residual_limit=np.inf)
     return np.linalg.norm(fitted - queries, axis=1), d[:, 1]
+
+
+def _scaled_neighbours(ratio: float, scale: float, low: int, high: int) -> int:
+    """``round(scale x ratio)`` clipped to ``[low, high]``: the denoising schedules' k."""
+    return int(np.clip(round(scale * ratio), low, high))
+
+
+def _move_coherence(points: np.ndarray, rows: np.ndarray, tree, k: int, neighbours: int) -> float:
+    """Median over ``rows`` of the mean cosine between a point's move onto the quadric of
+    its ``k`` nearest other points (no move or residual limit) and the moves of its
+    ``neighbours`` nearest other points; zero moves count as cosine 0."""
+    near = tree.query(points[rows], k=neighbours + 1, workers=1)[1][:, 1:]  # (S, neighbours)
+    needed, where = np.unique(np.concatenate([rows, near.ravel()]), return_inverse=True)
+    d, i = tree.query(points[needed], k=k + 1, workers=1)
+    moved = _quadric_projection(points[needed], points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=np.inf,
+                                residual_limit=np.inf) - points[needed]
+    length = np.linalg.norm(moved, axis=1, keepdims=True)
+    unit = np.divide(moved, length, out=np.zeros_like(moved), where=length > 0)
+    own, others = unit[where[: len(rows)]], unit[where[len(rows):]].reshape(len(rows), neighbours, 3)
+    return float(np.median(np.einsum("sc,snc->sn", own, others).mean(axis=1)))
+
+
+def move_coherence_naive(points: np.ndarray, *, k: int, neighbours: int = defaults.COHERENCE_NEIGHBOURS) -> float:
+    """Reference for `NoiseEstimate.coherence` over every point: brute-force neighbours and
+    project_to_surface_naive's fit without limits."""
+    points = np.asarray(points, np.float64)
+    unit = np.zeros_like(points)
+    order = [np.argsort(np.linalg.norm(points - q, axis=1), kind="stable")[1:] for q in points]
+    for m, q in enumerate(points):
+        move = project_to_surface_naive(q[None], points[order[m][:k]], k=k, max_move=np.inf, max_residual=np.inf)[0] - q
+        size = np.linalg.norm(move)
+        unit[m] = move / size if size > 0 else 0.0
+    cosines = [float(np.mean(unit[order[m][:neighbours]] @ unit[m])) for m in range(len(points))]
+    return float(np.median(cosines))
 
 
 def estimate_noise(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOURS, sample: int = defaults.NOISE_SAMPLE,
@@ -400,10 +439,16 @@ def estimate_noise(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOURS, sa
 
     rows = np.arange(len(points)) if len(points) <= sample else np.sort(
         np.random.default_rng(seed).choice(len(points), size=sample, replace=False))
-    offsets, nearest = _fit_offsets(points[rows], points, cKDTree(points), int(k))
+    tree = cKDTree(points)
+    offsets, nearest = _fit_offsets(points[rows], points, tree, int(k))
     spacing = float(np.median(nearest))
     low = float(np.quantile(offsets, defaults.NOISE_QUANTILE))
-    return NoiseEstimate(low / spacing if spacing > 0 else 0.0, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
+    estimate = NoiseEstimate(low / spacing if spacing > 0 else 0.0, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
+    if not estimate.ratio > defaults.NOISE_THRESHOLD:
+        return estimate
+    fit_k = min(max(_scaled_neighbours(estimate.ratio, defaults.DENOISE_SCALE, defaults.DENOISE_MIN_NEIGHBOURS,
+                                       defaults.DENOISE_MAX_NEIGHBOURS), defaults.NOISE_NEIGHBOURS), len(points) - 1)
+    return estimate._replace(coherence=_move_coherence(points, rows, tree, fit_k, defaults.COHERENCE_NEIGHBOURS))
 
 
 def estimate_noise_naive(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOURS) -> NoiseEstimate:
@@ -419,17 +464,29 @@ def estimate_noise_naive(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOU
         offsets[m] = np.linalg.norm(fitted - q)
     spacing = float(np.median(nearest))
     low = float(np.quantile(offsets, defaults.NOISE_QUANTILE))
-    return NoiseEstimate(low / spacing, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
+    estimate = NoiseEstimate(low / spacing, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
+    if not estimate.ratio > defaults.NOISE_THRESHOLD:
+        return estimate
+    return estimate._replace(coherence=move_coherence_naive(points, k=min(max(_scaled_neighbours(
+        estimate.ratio, defaults.DENOISE_SCALE, defaults.DENOISE_MIN_NEIGHBOURS, defaults.DENOISE_MAX_NEIGHBOURS),
+        defaults.NOISE_NEIGHBOURS), len(points) - 1)))
+
+
+def is_noisy(noise: NoiseEstimate) -> bool:
+    """Whether `puup upsample` treats a cloud as noisy: its ratio is above
+    ``NOISE_THRESHOLD`` and its coherence is at most ``NOISE_MAX_COHERENCE`` (above it the
+    large offsets are the shape's own thin walls or edges, which a denoising would erase)."""
+    return noise.ratio > defaults.NOISE_THRESHOLD and not noise.coherence > defaults.NOISE_MAX_COHERENCE
 
 
 def denoise_neighbours(noise: NoiseEstimate) -> int:
     """How many neighbours `denoise_points` fits to for a cloud of this noise: 0 (leave the
     cloud as it is) up to ``NOISE_THRESHOLD``, then ``DENOISE_SCALE x ratio`` within
     ``[DENOISE_MIN_NEIGHBOURS, DENOISE_MAX_NEIGHBOURS]``: more noise, wider fits."""
-    if not noise.ratio > defaults.NOISE_THRESHOLD:
+    if not is_noisy(noise):
         return 0
-    return int(np.clip(round(defaults.DENOISE_SCALE * noise.ratio), defaults.DENOISE_MIN_NEIGHBOURS,
-                       defaults.DENOISE_MAX_NEIGHBOURS))
+    return _scaled_neighbours(noise.ratio, defaults.DENOISE_SCALE, defaults.DENOISE_MIN_NEIGHBOURS,
+                              defaults.DENOISE_MAX_NEIGHBOURS)
 
 
 def noisy_denoise_neighbours(noise: NoiseEstimate) -> int:
@@ -437,10 +494,10 @@ def noisy_denoise_neighbours(noise: NoiseEstimate) -> int:
     (defaults.NOISY_MODEL_NAME) sees a noisy cloud: 0 (not noisy) up to ``NOISE_THRESHOLD``,
     then ``NOISY_DENOISE_SCALE x ratio`` within ``[NOISY_DENOISE_MIN_NEIGHBOURS,
     NOISY_DENOISE_MAX_NEIGHBOURS]``; its moves are capped at ``NOISY_DENOISE_MOVE_SIGMAS``."""
-    if not noise.ratio > defaults.NOISE_THRESHOLD:
+    if not is_noisy(noise):
         return 0
-    return int(np.clip(round(defaults.NOISY_DENOISE_SCALE * noise.ratio), defaults.NOISY_DENOISE_MIN_NEIGHBOURS,
-                       defaults.NOISY_DENOISE_MAX_NEIGHBOURS))
+    return _scaled_neighbours(noise.ratio, defaults.NOISY_DENOISE_SCALE, defaults.NOISY_DENOISE_MIN_NEIGHBOURS,
+                              defaults.NOISY_DENOISE_MAX_NEIGHBOURS)
 
 
 def denoise_points(

@@ -219,6 +219,34 @@ def test_estimate_noise_matches_its_naive_reference_and_the_true_sigma():
     assert clean.ratio < 0.005 < 0.04 < fast.ratio * 2
 
 
+def test_noise_coherence_matches_its_naive_reference_and_is_near_zero_for_noise():
+    from puup import defaults
+    from puup.refine import estimate_noise, estimate_noise_naive, is_noisy
+
+    pts = noisy_sphere(300, 0.05)
+    fast, slow = estimate_noise(pts), estimate_noise_naive(pts)
+    assert fast.ratio > defaults.NOISE_THRESHOLD  # so the coherence is computed
+    assert fast.coherence == pytest.approx(slow.coherence, abs=1e-6)
+    assert abs(fast.coherence) < 0.15 and is_noisy(fast)  # noise moves neighbours independently
+    assert estimate_noise(noisy_sphere(300, 0)).coherence == 0.0  # below the threshold: not computed
+
+
+def test_a_clean_cad_sample_with_coherent_moves_is_not_noisy(shared_data):
+    # cheese (train): a clean 2048-point sample reaches the ratio threshold, but its moves go together
+    from puup import defaults
+    from puup.io import read_mesh
+    from puup.refine import NoiseEstimate, denoise_neighbours, estimate_noise, is_noisy, noisy_denoise_neighbours
+    from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
+
+    mesh = read_mesh(shared_data / "meshes" / "train" / "cheese.off")
+    pts = sample_poisson_disk(normalise_mesh_vertices(mesh.vertices), mesh.faces, 2048, rng=np.random.default_rng(0))
+    noise = estimate_noise(pts)
+    assert noise.ratio > 2 * defaults.NOISE_THRESHOLD and noise.coherence > defaults.NOISE_MAX_COHERENCE
+    assert not is_noisy(noise) and denoise_neighbours(noise) == 0 and noisy_denoise_neighbours(noise) == 0
+    assert denoise_neighbours(noise._replace(coherence=0.0)) > 0  # the coherence alone decided
+    assert is_noisy(NoiseEstimate(0.1, 1.0, 1.0, defaults.NOISE_MAX_COHERENCE))  # at the limit: still noisy
+
+
 def test_estimate_noise_samples_large_clouds_with_its_seed():
     from puup.refine import estimate_noise
 

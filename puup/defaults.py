@@ -67,7 +67,8 @@ DENOISE_MAX_NEIGHBOURS = 64
 # Chosen on ten train meshes and the six val meshes, 2048 -> 8192 (docs/benchmarks.md, "The noise-trained model"),
 # CD x1e-3 train / val at 0.5 % and 1 % (clean model after today's denoising: 0.718 / 0.895, 1.046 / 1.497):
 # no denoising 0.593 / -, 1.552 / -; 2 x the neighbours 0.659 / 0.650, 0.904 / 1.303; 2.5 x 0.609 / 0.637,
-# 0.912 / 1.251 (best over both splits and levels); moves capped at 1 sigma 0.634 / 0.759, 0.920 / 2.528 and at
+# 0.912 / 1.251 (best over both splits and levels; as this scale and clip compute k, 0.616 / 0.637, 0.911 /
+# 1.252); moves capped at 1 sigma 0.634 / 0.759, 0.920 / 2.528 and at
 # 0.5 sigma with 3 x (better uniformity at 0.5 %) 0.554 / 0.959, 1.280 / 3.292: 1 % needs the full moves.
 NOISY_DENOISE_SCALE = 750.0
 NOISY_DENOISE_MIN_NEIGHBOURS = 30

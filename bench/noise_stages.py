@@ -83,8 +83,8 @@ def coherence_gate(raw: np.ndarray, denoised: np.ndarray, threshold: float, k: i
     same way (mean cosine of the move directions above ``threshold``): noise moves
     neighbours independently, while a fit across both sides of a thin part, or one that
     flattens a curved patch, moves them together. A refused move is cut to length ``clip``
-    (0: the point stays). (N, 3) float64. A lead for issue 12, not used by puup
-    (docs/benchmarks.md)."""
+    (0: the point stays). (N, 3) float64. A lead for issue 12, not used by puup, which
+    uses the same cosines once per cloud instead (`puup.refine.is_noisy`; docs/benchmarks.md)."""
     from scipy.spatial import cKDTree
 
     move = denoised - raw

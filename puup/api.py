@@ -43,7 +43,8 @@ class Upsampled:
     passes: one ``PassStats`` per pass of the model; seconds: wall time of the call;
     engine: the inference engine that ran the model (``"onnxruntime"`` or ``"openvino"``);
     noisy_model: the noise-trained model file that ran the first pass (the input was noisy),
-    or None when ``model`` ran every pass.
+    or None when ``model`` ran every pass; noise_ratio, noise_coherence: the input's noise
+    estimate (`puup.refine.NoiseEstimate`; None with ``denoise="off"``).
     """
 
     points: np.ndarray

@@ -200,9 +200,9 @@ def upsample(
         rich_help_panel=MODEL_PANEL,
     ),
     denoise: str = typer.Option(
-        "auto", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, run "
-        "--noisy-model on it (denoised first only when very noisy) or, without one, move it onto wider fits before "
-        "the network sees it; off; or a neighbour count K to always denoise with K (both: --model alone).",
+        "auto", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, move "
+        "it onto wider fits and run --noisy-model on it or, without one, move it onto the clean model's fits before "
+        "--model sees it; off; or a neighbour count K to always denoise with K (both: --model alone).",
         rich_help_panel=MODEL_PANEL,
     ),
     output: Optional[Path] = typer.Option(
@@ -329,10 +329,8 @@ def _noisy_input_message(result) -> str:
     head = f"Noisy input (noise ratio {result.noise_ratio:.3f}): "
     if result.noisy_model is None:
         return head + f"denoised with {result.denoise_k}-neighbour fits before upsampling (--denoise off to keep it as it is)"
-    first = (f"denoised with {result.denoise_k}-neighbour fits, then upsampled" if result.denoise_k
-             else "upsampled as it is (not denoised)")
-    return (head + f"{first} with the noise-trained model {result.noisy_model.name} "
-            "(--noisy-model none: denoise it for --model instead; --denoise off: neither)")
+    return (head + f"denoised with {result.denoise_k}-neighbour fits, then upsampled with the noise-trained model "
+            f"{result.noisy_model.name} (--noisy-model none: denoise it for --model instead; --denoise off: neither)")
 
 
 def _parse_noisy_model(text: str | None) -> str | Path | None:

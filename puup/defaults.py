@@ -44,11 +44,12 @@ NOISE_QUANTILE = 0.1
 NOISE_QUANTILE_PER_SIGMA = 0.126
 # Noise ratio (that quantile / median spacing) above which the input is denoised before the network sees it.
 # Train meshes, 2048 Poisson-disk points: clean 0.000-0.023 for 39 of the 42 (cheese 0.172, plate_holes and
-# round 0.125: see NOISE_MAX_COHERENCE), 0.25 % noise 0.02-0.04 (0.10), 0.5 % 0.04-0.12, 1 % 0.08-0.15. Real scans: bunny 0.004, autzen 0.013, table scene 0.009, hippo 0.026, milk 0.040.
+# round 0.125: see NOISE_MAX_COHERENCE), 0.25 % noise 0.02-0.04 (0.10), 0.5 % 0.04-0.12, 1 % 0.08-0.15.
+# Real scans: bunny 0.004, autzen 0.013, table scene 0.009, hippo 0.026, milk 0.040.
 NOISE_THRESHOLD = 0.04
 # A cloud above NOISE_THRESHOLD is still treated as clean when its neighbours' moves onto their fits go the same
 # way: median over sampled points of the mean cosine with their COHERENCE_NEIGHBOURS nearest points' moves above
-# NOISE_MAX_COHERENCE (refine.NoiseEstimate.coherence). Clean samples of thin-walled or many-edged CAD meshes reach
+# NOISE_MAX_COHERENCE (refine.NoiseEstimate.coherence). Clean samples of many-edged CAD meshes reach
 # the ratio threshold (train, 2048 points: cheese 0.172, plate_holes 0.125, round 0.125) and denoising them ruined
 # them (CD x1e-3 cheese 1.24 -> 3.64, plate_holes 0.27 -> 2.45). Coherence on train, all 42 meshes at 0 / 0.5 / 1 %
 # noise: cheese and plate_holes 0.47-0.56 at every level (where no denoising was also 2-3x better in CD); every
@@ -130,8 +131,8 @@ METADATA_FORMAT_VERSION = 1
 # The model bundled in the package.
 DEFAULT_MODEL_NAME = "punet_x4.onnx"
 # The bundled model for noisy input: the default model fine-tuned with noise augmentation, run on the first pass of
-# an input whose noise estimate is above NOISE_THRESHOLD (puup.pipeline.upsample_points); on noisy clouds it beat the
-# default model after denoising, while clean input keeps the default model. Same rate, patch size and metadata.
+# an input refine.is_noisy calls noisy (puup.pipeline.upsample_points); on noisy clouds it beat the default model
+# after denoising, while clean input keeps the default model. Same rate, patch size and metadata.
 NOISY_MODEL_NAME = "punet_x4_noisy.onnx"
 # Weight precisions a model file may declare (metadata "precision"; files without the key are fp32).
 FILE_PRECISIONS = ("fp32", "int8")

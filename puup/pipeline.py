@@ -15,8 +15,8 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, noisy_denoise_neighbours,
-                         project_to_surface, spread_points)
+from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, is_noisy,
+                         noisy_denoise_neighbours, project_to_surface, spread_points)
 from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -271,10 +271,10 @@ def upsample_points(
     (refine.denoise_points with refine.denoise_neighbours' k); "off" never; an int k
     always denoises with k neighbours. noisy_model: a model trained on noisy patches, or a
     zero-argument callable returning one (called only when an input needs it, so it loads
-    lazily), or None. Under denoise="auto" only, when the input is noisy (its
-    refine.denoise_neighbours k is above 0) and noisy_model is given, the first pass runs
-    noisy_model on the input denoised with refine.noisy_denoise_neighbours' k and moves of
-    at most defaults.NOISY_DENOISE_MOVE_SIGMAS noise sigmas; later passes see puup's own output and run `model`. Its rate must be
+    lazily), or None. Under denoise="auto" only, when refine.is_noisy and noisy_model is
+    given, the first pass runs noisy_model on the input denoised with
+    refine.noisy_denoise_neighbours' k and moves of at most defaults.NOISY_DENOISE_MOVE_SIGMAS
+    noise sigmas; later passes see puup's own output and run `model`. Its rate must be
     `model`'s (InputError when it is loaded). Without it, or with denoise "off" or an int,
     the output is the same bit for bit as with noisy_model=None. on_pass(i, n_passes, n_patches_estimate)
     announces each pass. check_memory: before the first pass, refuse work whose memory
@@ -304,13 +304,16 @@ def upsample_points(
     if denoise != "off" and (n >= defaults.NOISE_MIN_POINTS if denoise == "auto" else n > defaults.NOISE_NEIGHBOURS):
         t0 = time.perf_counter()
         result.noise = estimate_noise(points)
-        result.denoise_k = denoise_neighbours(result.noise) if denoise == "auto" else int(denoise)
         move_sigmas = defaults.DENOISE_MOVE_SIGMAS
-        if denoise == "auto" and result.denoise_k and noisy_model is not None:
+        if denoise != "auto":
+            result.denoise_k = int(denoise)
+        elif noisy_model is not None and is_noisy(result.noise):
             first_model = load_noisy_model(noisy_model, model)
             result.noisy = True
             result.denoise_k = noisy_denoise_neighbours(result.noise)
             move_sigmas = defaults.NOISY_DENOISE_MOVE_SIGMAS
+        else:
+            result.denoise_k = denoise_neighbours(result.noise)
         if result.denoise_k:
             current = denoise_points(points, k=min(result.denoise_k, n - 1), sigma=result.noise.sigma, move_sigmas=move_sigmas)
         result.denoise_s = time.perf_counter() - t0

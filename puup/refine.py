@@ -366,9 +366,11 @@ class NoiseEstimate(NamedTuple):
     sigma: the noise's standard deviation that quantile implies for Gaussian noise, in
     the cloud's units. spacing: the median nearest-neighbour distance, in its units.
     coherence: for a ratio above ``NOISE_THRESHOLD``, how much neighbouring points' moves
-    onto their wider fits point the same way (`move_coherence`; 0 below the threshold, where
-    it is not computed): noise moves neighbours independently (about 0), while thin walls
-    and sharp edges, which also raise the ratio, move them together.
+    onto their fits point the same way (median mean cosine, `move_coherence_naive` is its
+    reference; 0 below the threshold, where it is not computed): noise moves neighbours
+    independently (about 0), while fits that round off the same edge from both sides, which
+    also raise the ratio, move them together. Walls thinner than the spacing look like noise
+    to both measures.
     """
 
     ratio: float
@@ -388,6 +390,13 @@ def _fit_offsets(queries: np.ndarray, points: np.ndarray, tree, k: int) -> tuple
 def _scaled_neighbours(ratio: float, scale: float, low: int, high: int) -> int:
     """``round(scale x ratio)`` clipped to ``[low, high]``: the denoising schedules' k."""
     return int(np.clip(round(scale * ratio), low, high))
+
+
+def _coherence_fit_k(ratio: float, n: int) -> int:
+    """Neighbours of the fits whose moves the coherence compares: the clean denoising's k for
+    this ratio (at least NOISE_NEIGHBOURS), and fewer than the cloud's ``n`` points."""
+    k = _scaled_neighbours(ratio, defaults.DENOISE_SCALE, defaults.DENOISE_MIN_NEIGHBOURS, defaults.DENOISE_MAX_NEIGHBOURS)
+    return min(max(k, defaults.NOISE_NEIGHBOURS), n - 1)
 
 
 def _move_coherence(points: np.ndarray, rows: np.ndarray, tree, k: int, neighbours: int) -> float:
@@ -446,8 +455,7 @@ def estimate_noise(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOURS, sa
     estimate = NoiseEstimate(low / spacing if spacing > 0 else 0.0, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
     if not estimate.ratio > defaults.NOISE_THRESHOLD:
         return estimate
-    fit_k = min(max(_scaled_neighbours(estimate.ratio, defaults.DENOISE_SCALE, defaults.DENOISE_MIN_NEIGHBOURS,
-                                       defaults.DENOISE_MAX_NEIGHBOURS), defaults.NOISE_NEIGHBOURS), len(points) - 1)
+    fit_k = _coherence_fit_k(estimate.ratio, len(points))
     return estimate._replace(coherence=_move_coherence(points, rows, tree, fit_k, defaults.COHERENCE_NEIGHBOURS))
 
 
@@ -467,21 +475,19 @@ def estimate_noise_naive(points: np.ndarray, *, k: int = defaults.NOISE_NEIGHBOU
     estimate = NoiseEstimate(low / spacing, low / defaults.NOISE_QUANTILE_PER_SIGMA, spacing)
     if not estimate.ratio > defaults.NOISE_THRESHOLD:
         return estimate
-    return estimate._replace(coherence=move_coherence_naive(points, k=min(max(_scaled_neighbours(
-        estimate.ratio, defaults.DENOISE_SCALE, defaults.DENOISE_MIN_NEIGHBOURS, defaults.DENOISE_MAX_NEIGHBOURS),
-        defaults.NOISE_NEIGHBOURS), len(points) - 1)))
+    return estimate._replace(coherence=move_coherence_naive(points, k=_coherence_fit_k(estimate.ratio, len(points))))
 
 
 def is_noisy(noise: NoiseEstimate) -> bool:
     """Whether `puup upsample` treats a cloud as noisy: its ratio is above
     ``NOISE_THRESHOLD`` and its coherence is at most ``NOISE_MAX_COHERENCE`` (above it the
-    large offsets are the shape's own thin walls or edges, which a denoising would erase)."""
+    large offsets are the shape's own edges, which a denoising would round off)."""
     return noise.ratio > defaults.NOISE_THRESHOLD and not noise.coherence > defaults.NOISE_MAX_COHERENCE
 
 
 def denoise_neighbours(noise: NoiseEstimate) -> int:
     """How many neighbours `denoise_points` fits to for a cloud of this noise: 0 (leave the
-    cloud as it is) up to ``NOISE_THRESHOLD``, then ``DENOISE_SCALE x ratio`` within
+    cloud as it is) unless `is_noisy`, then ``DENOISE_SCALE x ratio`` within
     ``[DENOISE_MIN_NEIGHBOURS, DENOISE_MAX_NEIGHBOURS]``: more noise, wider fits."""
     if not is_noisy(noise):
         return 0
@@ -491,8 +497,8 @@ def denoise_neighbours(noise: NoiseEstimate) -> int:
 
 def noisy_denoise_neighbours(noise: NoiseEstimate) -> int:
     """How many neighbours `denoise_points` fits to before the noise-trained model
-    (defaults.NOISY_MODEL_NAME) sees a noisy cloud: 0 (not noisy) up to ``NOISE_THRESHOLD``,
-    then ``NOISY_DENOISE_SCALE x ratio`` within ``[NOISY_DENOISE_MIN_NEIGHBOURS,
+    (defaults.NOISY_MODEL_NAME) sees a noisy cloud: 0 unless `is_noisy`, then
+    ``NOISY_DENOISE_SCALE x ratio`` within ``[NOISY_DENOISE_MIN_NEIGHBOURS,
     NOISY_DENOISE_MAX_NEIGHBOURS]``; its moves are capped at ``NOISY_DENOISE_MOVE_SIGMAS``."""
     if not is_noisy(noise):
         return 0

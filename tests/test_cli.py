@@ -331,7 +331,7 @@ def test_noisy_input_runs_the_noise_trained_model_unless_none(noisy_cloud, tmp_p
     assert summary["noisy_model"] == str(default_noisy_model_path()) and summary["noise_ratio"] > 0.04
     line = " ".join(res.stderr.split())
     assert line.startswith(f"Noisy input (noise ratio {summary['noise_ratio']:.3f}): ")
-    assert (("upsampled as it is (not denoised)" in line) == (summary["denoise_k"] == 0))
+    assert summary["denoise_k"] > 0 and f"denoised with {summary['denoise_k']}-neighbour fits, then upsampled" in line
     assert ("with the noise-trained model punet_x4_noisy.onnx (--noisy-model none: denoise it for --model instead; "
             "--denoise off: neither)") in line
     for i, args in enumerate((["--noisy-model", "none"], ["--noisy-model", "None", "--model", str(default_model_path())],

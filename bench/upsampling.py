@@ -123,12 +123,12 @@ def floor_sample(vertices: np.ndarray, faces: np.ndarray, protocol: Protocol, in
 # ----------------------------------------------------------------------------- methods
 
 
-def make_methods(model, seed: int, *, int8_model=None, bf16_model=None, noisy_models=None) -> dict:
+def make_methods(model, seed: int, *, int8_model=None, bf16_model=None, noisy_models=None, tiling: str = "auto") -> dict:
     """Method name -> ``f(points (N, 3) float64, n_out) -> (n_out, 3)``; None where the
     method cannot run here (EAR without the ``cgal`` package, int8 without its model, bf16
     without openvino or a CPU with bfloat16 instructions). noisy_models: ``{"fp32", "int8",
     "bf16"}`` -> zero-argument loaders of the noisy model (`upsample_points(noisy_model=...)`)
-    of each precision, or None for none."""
+    of each precision, or None for none. tiling: `upsample_points(tiling=...)` of every puup row."""
     from puup.pipeline import upsample_points
 
     noisy_models = noisy_models or {}
@@ -136,7 +136,7 @@ def make_methods(model, seed: int, *, int8_model=None, bf16_model=None, noisy_mo
     def puup_with(net, refine, spread=defaults.SPREAD_ITERS, precision="fp32"):
         def run(points, n_out):
             out = upsample_points(points, net, rate=n_out / len(points), seed=seed, refine=refine, spread=spread,
-                                  noisy_model=noisy_models.get(precision)).points
+                                  noisy_model=noisy_models.get(precision), tiling=tiling).points
             if len(out) != n_out:
                 raise RuntimeError(f"puup returned {len(out)} points, expected {n_out}")
             return np.asarray(out, dtype=np.float64)
@@ -377,6 +377,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     add("--protocols", default="A,B", help="protocols to run: A (2048 -> 8192), B (5000 -> 20000); default A,B")
     add("--methods", help=f"comma-separated subset of {','.join(METHODS)}; default: all")
     add("--seed", type=int, default=defaults.SEED, help=f"seed of inputs, disks and methods (default {defaults.SEED})")
+    add("--tiling", choices=("auto", "balls", "cells"), default="auto",
+        help="how puup cuts each input into patches (`puup upsample --tiling`; default auto)")
     add("--threads", type=int, default=0, help="onnxruntime threads for puup (default 0: onnxruntime's choice)")
     add("--out", type=Path, help="write every number (per shape and pooled) to this JSON file")
     add("--markdown", action="store_true", help="print the whole docs/benchmarks.md section, not just the tables")
@@ -448,7 +450,8 @@ def main(argv=None) -> int:
         noisy_models = {"fp32": loader("fp32", noisy_path), "int8": loader("int8", int8_model_path(noisy_path)),
                         "bf16": loader("bf16", noisy_path, engine="openvino", precision="bf16")}
     methods = {k: v for k, v in make_methods(model, args.seed, int8_model=int8_model, bf16_model=bf16_model,
-                                             noisy_models=noisy_models).items() if k in method_names}
+                                             noisy_models=noisy_models, tiling=args.tiling).items()
+               if k in method_names}
     if "puup int8" in methods and methods["puup int8"] is None:
         log(f"puup int8: {int8_path} does not exist (python -m export.quantize MODEL); its rows are n/a")
     if "EAR" in methods and methods["EAR"] is None:
@@ -465,6 +468,7 @@ def main(argv=None) -> int:
         "meshes": _shown_path(args.meshes),
         "noise": args.noise,
         "seed": args.seed,
+        "tiling": args.tiling,
         "disks": args.disks,
         "model": _shown_path(model_path),
         "int8_model": _shown_path(int8_path),

@@ -31,6 +31,11 @@ OPSET = 18
 PARITY_TOLERANCE = 1e-4
 # Patches per parity batch, and batches (with different sizes, to exercise the dynamic axis).
 PARITY_BATCHES = (1, 3)
+# Widest patch a model with a dynamic point axis is exported for (the ball queries are
+# quadratic in it: 8192 points are 256 MiB of distances per patch at the first level).
+MAX_PATCH_POINTS = 8192
+# Patch widths, in multiples of num_points, the parity check also runs on such a model.
+PARITY_WIDTHS = (2,)
 
 
 class ParityReport(NamedTuple):
@@ -62,9 +67,26 @@ def build_metadata(config: NetworkConfig, provenance: dict | None = None, metric
             "set-abstraction level i uses the first patch_size / level_divisors[i] points as centroids",
         },
         "output_layout": "row j * patch_size + i comes from expansion branch j of input point i",
+        **({"wide_patches": wide_patches(config)} if wide_patches(config) else {}),
         "network": config.to_dict(),
         "training": provenance or {},
         "metrics": metrics or {},
+    }
+
+
+def wide_patches(config: NetworkConfig) -> dict | None:
+    """The ``wide_patches`` metadata of a model that takes patches of any multiple of its
+    last level divisor (PointNet++ backbones; the PointNet baseline max-pools over the
+    whole patch, so a wider patch would change its global feature): None for the others."""
+    if config.backbone != "pointnet++":
+        return None
+    return {
+        "multiple": config.level_divisors[-1],
+        "max": MAX_PATCH_POINTS,
+        "scale_points": config.num_points,
+        "description": "the input axis 1 takes any multiple of `multiple` up to `max` points; a patch wider "
+        "than patch_size is centred and scaled by its first `scale_points` rows (the points nearest its seed), "
+        "so the network reads it at its training scale",
     }
 
 
@@ -107,8 +129,11 @@ def check_parity(model: PUNet, path: str | Path, *, seed: int = 0, tolerance: fl
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     worst, count = 0.0, 0
     model = model.eval()
-    for i, b in enumerate(PARITY_BATCHES):
-        x = random_unit_patches(b, model.config.num_points, seed=seed + i)
+    sizes = [(b, model.config.num_points) for b in PARITY_BATCHES]
+    if wide_patches(model.config):
+        sizes += [(1, w * model.config.num_points) for w in PARITY_WIDTHS]
+    for i, (b, n) in enumerate(sizes):
+        x = random_unit_patches(b, n, seed=seed + i)
         got = session.run(None, {"points": x})[0]
         with torch.no_grad():
             want = model(torch.from_numpy(x)).numpy()
@@ -137,6 +162,11 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
     try:
         example = torch.from_numpy(random_unit_patches(2, model.config.num_points, seed=0))
         batch = torch.export.Dim("batch", min=1, max=4096)
+        axes = {0: batch}
+        wide = wide_patches(model.config)
+        if wide:  # the point axis too, in multiples of the last level's divisor
+            m = wide["multiple"]
+            axes[1] = m * torch.export.Dim("patch", min=max(1, 16 // m), max=MAX_PATCH_POINTS // m)
         # the exporter logs a warning per missing torchvision op; nothing here uses torchvision
         logging.getLogger("torch.onnx").setLevel(logging.ERROR)
         with warnings.catch_warnings():
@@ -147,7 +177,7 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
                 tmp,
                 input_names=["points"],
                 output_names=["upsampled"],
-                dynamic_shapes={"xyz": {0: batch}},
+                dynamic_shapes={"xyz": axes},
                 opset_version=OPSET,
                 dynamo=True,
                 external_data=False,
@@ -171,6 +201,36 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
         data = Path(tmp + ".data")
         if data.exists():
             data.unlink()
+
+
+def load_onnx_model(path: str | Path) -> tuple[PUNet, dict]:
+    """Rebuild the PUNet of a puup model file from its ``network`` metadata and its weights
+    (the initialisers keep the torch parameter names); returns (model, metadata).
+
+    For re-exporting a released file with the current exporter (``python -m export
+    --from-onnx``): the weights are copied exactly, so the network is the same function.
+    Raises InputError naming the file if it is not an fp32 puup model.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    from puup.errors import InputError
+
+    proto = onnx.load(str(path))
+    try:
+        meta = {p.key: json.loads(p.value) for p in proto.metadata_props}
+        config = NetworkConfig.from_dict(meta["network"])
+    except (KeyError, ValueError, TypeError) as exc:
+        raise InputError(f"{path} is not a puup model file (its network metadata: {exc})") from None
+    if meta.get("precision", "fp32") != "fp32":
+        raise InputError(f"{path} is a {meta['precision']} copy; re-export its fp32 model, then quantise that")
+    model = PUNet(config)
+    weights = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
+    missing = [k for k in model.state_dict() if k not in weights]
+    if missing:
+        raise InputError(f"{path}: weights {', '.join(missing[:3])} are missing; it was not exported by puup")
+    model.load_state_dict({k: torch.from_numpy(weights[k].copy()) for k in model.state_dict()})
+    return model.eval(), meta
 
 
 def load_checkpoint_model(checkpoint: str | Path) -> tuple[PUNet, dict]:

@@ -10,6 +10,19 @@ Modules import from here instead of burying numbers in code.
 # meshes/val (2048 -> 8192: 0.337 against 0.338 x1e-3; 5000 -> 20000: 0.189 against 0.191), but its NUC at the
 # largest disks tied midpoint's instead of beating it (docs/benchmarks.md), so 2 stays.
 PATCH_OVERLAP = 2.0
+# Cell tiling (puup/tiling.py, extract_cells) for models that take wide patches: patches of
+# CELL_PATCH_POINTS rows around cells of at most CELL_POINTS, so at least 0.78 of the network's
+# outputs are kept (0.45-0.5 with balls); used for clouds of CELL_MIN_POINTS points or more.
+# Chosen on the val meshes (docs/benchmarks.md, "Cell tiling").
+CELL_PATCH_POINTS = 1024
+CELL_POINTS = 800
+CELL_MIN_POINTS = 8192
+# Each point's nearest points searched for its cell's halo (24 reach ~2.8 spacings; a halo
+# of 224 points around an 800-point cell is ~2.4 spacings thick, and a short one is filled).
+CELL_HALO_NEIGHBOURS = 24
+# Points per network call with wide patches (BATCH_SIZE patches of 256: per point, a batch
+# of 2,048 points ran as fast as 8 patches of 256, and 8,192 points 1.3x slower).
+BATCH_POINTS = 2048
 # Fewest finite points `puup upsample` accepts: below this a patch has no surface to
 # learn from and unit-sphere normalisation is ill-defined.
 MIN_POINTS = 16

@@ -153,15 +153,18 @@ class Normalised(NamedTuple):
     scales: np.ndarray
 
 
-def normalise_patches(patches: np.ndarray) -> Normalised:
+def normalise_patches(patches: np.ndarray, scale_rows: int | None = None) -> Normalised:
     """Centre each patch on its centroid and scale its farthest point to distance 1.
 
     patches: (B, P, 3) float64 in input units (`centroid_unit_sphere` of each). The
     subtraction happens in float64, so georeferenced coordinates keep their precision; the
     result is cast to float32. Raises ValueError for a patch whose points all coincide.
+    scale_rows: take the centre and scale from the first ``scale_rows`` rows only (a wide
+    patch, whose first rows are the model's patch_size points nearest its seed: they fill
+    the unit sphere and the rest lie outside it); None: from all rows.
     """
     check_shape(patches, ("B", "P", 3), name="patches")
-    sphere = centroid_unit_sphere(patches)
+    sphere = centroid_unit_sphere(patches if scale_rows is None else patches[:, :scale_rows])
     if (sphere.radius <= defaults.MIN_PATCH_RADIUS).any():
         raise ValueError("a patch has all its points at one location; remove duplicate points")
     return Normalised(sphere.apply(patches).astype(np.float32), sphere.centre, sphere.radius)

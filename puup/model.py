@@ -34,6 +34,7 @@ OPTIONAL_KEYS = {
     "precision": str,
     "training": dict,
     "metrics": dict,
+    "wide_patches": dict,
 }
 
 
@@ -118,6 +119,16 @@ def probe_patch(patch_size: int) -> np.ndarray:
     r = np.sqrt(1.0 - z * z)
     angle = np.pi * (3.0 - np.sqrt(5.0)) * i
     return np.stack([r * np.cos(angle), r * np.sin(angle), z], axis=1)[None].astype(np.float32)
+
+
+def _wide_limits(wide: dict, patch_size: int, path: Path) -> tuple[int, int]:
+    """(max points, multiple) of a ``wide_patches`` metadata value; InputError when unusable."""
+    limits = (wide.get("max"), wide.get("multiple"), wide.get("scale_points"))
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in limits) or \
+            limits[2] != patch_size or limits[0] < patch_size or patch_size % limits[1]:
+        raise InputError(f"model {path}: metadata key 'wide_patches' {wide!r} needs integers max >= patch_size, "
+                         f"multiple dividing patch_size and scale_points = patch_size ({patch_size}); re-export the model")
+    return limits[0], limits[1]
 
 
 def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
@@ -505,7 +516,13 @@ class Model:
         self.session = opener(self.path, threads=threads, device=device)
         self.info = parse_metadata(self.session.metadata, self.path)
         shapes = self.session.input_shapes
-        if len(shapes) != 1 or shapes[0][-2:] != [self.info.patch_size, 3]:
+        self.max_patch_points, self.patch_multiple = self.info.patch_size, self.info.patch_size
+        wide = self.info.metadata.get("wide_patches")
+        if len(shapes) == 1 and shapes[0][-2:] == [None, 3] and wide is not None:
+            self.max_patch_points, self.patch_multiple = _wide_limits(wide, self.info.patch_size, self.path)
+            if engine == "openvino":  # measured with onnxruntime only: OpenVINO keeps the training width
+                self.max_patch_points = self.patch_multiple = self.info.patch_size
+        elif len(shapes) != 1 or shapes[0][-2:] != [self.info.patch_size, 3]:
             raise InputError(f"model {self.path}: input {shapes} does not match patch_size={self.info.patch_size}")
         if bf16 and self.info.precision != "fp32":
             raise InputError(f"{{precision}} bf16 runs an fp32 model in mixed precision; {self.path} is {self.info.precision}: "
@@ -543,18 +560,22 @@ class Model:
                              "re-export the model") from None
         self._check_output(out, 1, "a probe patch")
 
-    def _output_error(self, what: str) -> InputError:
+    def _output_error(self, what: str, points: int | None = None) -> InputError:
         info = self.info
+        points = points or info.patch_size
         return InputError(
             f"model {self.path} {what}, but its metadata keys 'rate' ({info.rate}) and 'patch_size' "
-            f"({info.patch_size}) promise (batch, {info.rate * info.patch_size}, 3); re-export the model"
+            f"({info.patch_size}) promise (batch, {info.rate * points}, 3); re-export the model"
         )
 
-    def _check_output(self, out, batch: int, what: str) -> None:
-        """InputError unless ``out`` is (batch, rate * patch_size, 3) float32 and finite."""
+    def _check_output(self, out, batch: int, what: str, points: int | None = None) -> None:
+        """InputError unless ``out`` is (batch, rate * points, 3) float32 and finite
+        (points: the patch width, default patch_size)."""
         out = np.asarray(out)
-        if out.shape != (batch, self.info.rate * self.info.patch_size, 3):
-            raise self._output_error(f"gives an output of shape {out.shape} for {what} of shape ({batch}, {self.patch_size}, 3)")
+        points = points or self.patch_size
+        if out.shape != (batch, self.info.rate * points, 3):
+            raise self._output_error(f"gives an output of shape {out.shape} for {what} of shape ({batch}, {points}, 3)",
+                                     points)
         if out.dtype != np.float32:
             raise InputError(f"model {self.path} gives {out.dtype} output for {what}; a puup model outputs float32")
         bad = int(out.size - np.count_nonzero(np.isfinite(out)))
@@ -572,9 +593,19 @@ class Model:
     def patch_size(self) -> int:
         return self.info.patch_size
 
+    @property
+    def wide(self) -> bool:
+        """Whether this model (file and engine) takes patches wider than patch_size."""
+        return self.max_patch_points > self.patch_size
+
     def run(self, patches: np.ndarray) -> np.ndarray:
-        """patches: (B, patch_size, 3) float32 -> (B, rate * patch_size, 3) float32."""
-        check_shape(patches, ("B", self.patch_size, 3), name="patches")
+        """patches: (B, P, 3) float32 -> (B, rate * P, 3) float32. P is patch_size, or for a
+        `wide` model any multiple of `patch_multiple` up to `max_patch_points`."""
+        check_shape(patches, ("B", "P" if self.wide else self.patch_size, 3), name="patches")
+        points = patches.shape[1]
+        if points != self.patch_size and not (points % self.patch_multiple == 0 and points <= self.max_patch_points):
+            raise ValueError(f"patches have {points} points; model {self.path} takes {self.patch_size}, or a multiple "
+                             f"of {self.patch_multiple} up to {self.max_patch_points}")
         out = self.session.run(np.ascontiguousarray(patches, dtype=np.float32))
-        self._check_output(out, len(patches), "a batch of patches")
+        self._check_output(out, len(patches), "a batch of patches", points)
         return out

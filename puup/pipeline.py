@@ -17,7 +17,7 @@ from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
 from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, is_noisy,
                          noisy_denoise_neighbours, project_to_surface, spread_points)
-from puup.tiling import assign_owners, extract_patches, merge_patches, order_patch_fps
+from puup.tiling import assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
 RATE_TOLERANCE = 1e-9
@@ -156,6 +156,26 @@ def check_memory_for(plans: list[PassPlan], model_rate: int, *, rate: float | No
     )
 
 
+TILINGS = ("auto", "balls", "cells")
+
+
+def choose_tiling(tiling: str, n: int, model: Model) -> str:
+    """The tiling a pass over `n` points runs: "balls" or "cells" (see `upsample_pass`).
+    Raises InputError for an unknown name, or "cells" with a model or cloud that cannot."""
+    if tiling not in TILINGS:
+        raise InputError(f"{{tiling}} must be one of {', '.join(TILINGS)}, got {tiling!r}", params=["tiling"])
+    fits = getattr(model, "wide", False) and model.max_patch_points >= defaults.CELL_PATCH_POINTS
+    if tiling == "auto":
+        return "cells" if fits and n >= defaults.CELL_MIN_POINTS else "balls"
+    if tiling == "cells" and not fits:
+        raise InputError(f"{{tiling}} cells needs a model that takes patches of {defaults.CELL_PATCH_POINTS} points "
+                         f"(re-export it with `python -m export --from-onnx`) and the onnxruntime engine; "
+                         "use {tiling} balls", params=["tiling"])
+    if tiling == "cells" and n <= defaults.CELL_PATCH_POINTS:
+        return "balls"  # one patch holds the whole cloud: nothing to cut
+    return tiling
+
+
 def upsample_pass(
     points: np.ndarray,
     model: Model,
@@ -166,8 +186,14 @@ def upsample_pass(
     refine: bool = True,
     spread: int = defaults.SPREAD_ITERS,
     on_batch: Callable[[int, int], None] | None = None,
+    tiling: str = "auto",
 ) -> tuple[np.ndarray, PassStats]:
     """One pass: points (N, 3) float64 -> (n_out, 3) float64.
+
+    tiling: "balls" (`extract_patches`, patches of the model's patch_size), "cells"
+    (`extract_cells`, wide patches: a model with ``wide_patches`` and N above
+    defaults.CELL_PATCH_POINTS) or "auto": cells for such a model from
+    defaults.CELL_MIN_POINTS points, balls otherwise (`choose_tiling`).
 
     refine: before the FPS merge, refine the network's outputs (puup.refine): project_to_surface
     moves them onto the surface of the input points, `spread` iterations of
@@ -177,16 +203,21 @@ def upsample_pass(
     after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
-    tiling = extract_patches(points, model.patch_size, start=start)
-    owned = assign_owners(tiling, len(points))
+    if choose_tiling(tiling, len(points), model) == "cells":
+        tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
+        owned, scale_rows = tiles.owned, model.patch_size
+        batch_size = max(1, batch_size * model.patch_size // defaults.CELL_PATCH_POINTS)  # same points per call
+    else:
+        tiles = extract_patches(points, model.patch_size, start=start)
+        owned, scale_rows = assign_owners(tiles, len(points)), None
     t_tiled = time.perf_counter()
-    total = len(tiling.patches)
+    total = len(tiles.patches)
     r = model.rate
     candidates = np.empty((r * len(points), 3), np.float64)
     filled = 0
     for lo in range(0, total, batch_size):
-        rows = tiling.patches[lo : lo + batch_size]
-        norm = normalise_patches(points[rows])
+        rows = tiles.patches[lo : lo + batch_size]
+        norm = normalise_patches(points[rows], scale_rows)
         orders = [order_patch_fps(p) for p in norm.points]
         ordered = np.stack([p[o] for p, o in zip(norm.points, orders)])
         out = denormalise_patches(model.run(ordered), norm.centres, norm.scales)  # (b, r * P, 3)
@@ -207,7 +238,7 @@ def upsample_pass(
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     t_end = time.perf_counter()
-    cov = tiling.coverage
+    cov = tiles.coverage
     stats = PassStats(
         len(points), n_out, total, len(candidates), float(cov.mean()), t_end - t0,
         tiling_s=t_tiled - t0, network_s=t_net - t_tiled, refine_s=t_refined - t_net, merge_s=t_end - t_refined,
@@ -261,6 +292,7 @@ def upsample_points(
     on_batch: Callable[[int, int], None] | None = None,
     check_memory: bool = True,
     noisy_model: Model | Callable[[], Model] | None = None,
+    tiling: str = "auto",
 ) -> UpsampleResult:
     """Upsample `points` (N, 3) float64 by `rate` in `iters` passes (see plan_passes).
 
@@ -279,10 +311,13 @@ def upsample_points(
     the output is the same bit for bit as with noisy_model=None. on_pass(i, n_passes, n_patches_estimate)
     announces each pass. check_memory: before the first pass, refuse work whose memory
     estimate (`estimate_memory`) exceeds what the machine has available (see
-    `check_memory_for`). Raises InputError for fewer than defaults.MIN_POINTS points.
+    `check_memory_for`). tiling: how each pass cuts its input into patches ("auto",
+    "balls" or "cells": see upsample_pass). Raises InputError for fewer than
+    defaults.MIN_POINTS points.
     """
     check_points(points)
     n = len(points)
+    choose_tiling(tiling, n, model)  # an unknown name, or cells with a model that cannot, fails before any work
     if n < defaults.MIN_POINTS:
         raise InputError(f"the cloud has {n} finite points; puup needs at least {defaults.MIN_POINTS}")
     if np.ptp(points, axis=0).max() <= defaults.MIN_PATCH_RADIUS:
@@ -322,7 +357,8 @@ def upsample_points(
             on_pass(i, len(plans), plan.n_in)
         start = int(rng.integers(len(current)))
         net = first_model if i == 0 else model
-        current, stats = upsample_pass(current, net, plan.n_out, batch_size=batch_size, start=start, refine=refine, spread=spread, on_batch=on_batch)
+        current, stats = upsample_pass(current, net, plan.n_out, batch_size=batch_size, start=start, refine=refine, spread=spread,
+                                       on_batch=on_batch, tiling=tiling)
         result.passes.append(stats)
     result.points = current
     return result

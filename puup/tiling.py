@@ -9,6 +9,16 @@ Merge rule: each input point is *owned* by the patch in which it ranks nearest t
 seed (deepest inside), and only the owner's r outputs of that point are kept, so every
 point contributes exactly r candidates, all from a patch that saw it from the inside.
 The pooled candidates are then reduced by farthest point sampling to the exact count.
+
+Cell tiling (`extract_cells`, for models that take wide patches): the ball rule above runs
+each point through the network about twice (coverage 2: FPS balls cannot cover a surface
+with less, and the coverage rounds add a patch at every gap). Here the cloud is cut into
+cells of equal size by recursive bisection, each point is owned by its own cell, and each
+patch is its cell plus a halo of the points nearest the cell, up to the patch width: with
+cells of 800 and patches of 1,024 points, 78 % of the network's work is kept. The patch is
+scaled by its model-patch_size points nearest the seed (`normalise_patches(scale_rows=)`),
+so the network sees its training scale, and the halo gives owned points as much context on
+every side as a ball patch gives its owned points (docs/benchmarks.md, "Cell tiling").
 Pooling every patch's outputs instead lets FPS, which always picks the most isolated
 candidates first, collect the strays that patches produce at their rims: on the val
 meshes that doubled the Chamfer distance (docs/benchmarks.md).
@@ -70,6 +80,105 @@ def extract_patches(points: np.ndarray, patch_size: int, *, overlap: float = def
         all_seeds.append(extra)
         all_patches.append(more)
     return Tiling(np.concatenate(all_seeds), np.concatenate(all_patches))
+
+
+class CellTiling(NamedTuple):
+    """``seeds (S,)``, ``patches (S, P)`` int64 indices into the points, and ``owned (S, P)
+    bool``: exactly one True per point, in its cell's patch. Each patch row starts with its
+    seed, then its cell's points by distance from the seed, then the halo."""
+
+    seeds: np.ndarray
+    patches: np.ndarray
+    owned: np.ndarray
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """(N,) int64: how many patches contain each point."""
+        return np.bincount(self.patches.ravel())
+
+
+def bisect_cells(points: np.ndarray, cell_points: int) -> np.ndarray:
+    """Cut ``points (N, 3)`` into S = ceil(N / cell_points) cells of floor or ceil(N / S)
+    points: ``(N,) int64`` cell labels in [0, S).
+
+    Recursive bisection: a node that must hold k cells is cut across the longest side of
+    its bounding box at the count that gives its two halves k // 2 and k - k // 2 cells,
+    so every cell gets the same share of points (± 1) and stays compact.
+    """
+    n = len(points)
+    labels = np.empty(n, np.int64)
+    stack = [(np.arange(n), max(1, math.ceil(n / cell_points)))]
+    count = 0
+    while stack:
+        idx, k = stack.pop()
+        if k == 1:
+            labels[idx] = count
+            count += 1
+            continue
+        p = points[idx]
+        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+        cut = round(len(idx) * (k // 2) / k)
+        part = np.argpartition(p[:, axis], cut)
+        stack.append((idx[part[cut:]], k - k // 2))
+        stack.append((idx[part[:cut]], k // 2))
+    return labels
+
+
+def extract_cells(
+    points: np.ndarray, patch_points: int, cell_points: int, *, halo_neighbours: int = defaults.CELL_HALO_NEIGHBOURS,
+) -> CellTiling:
+    """Tile `points` (N, 3) float64, N > patch_points, into patches of `patch_points` rows
+    around cells of at most `cell_points` < patch_points points (`bisect_cells`).
+
+    A cell's seed is its point nearest the cell's centroid. Its halo is the points of other
+    cells in order of their distance to the cell (over each point's `halo_neighbours`
+    nearest points); when that gives fewer than patch_points - cell rows, the seed's nearest
+    points outside the patch fill the rest.
+    """
+    n = len(points)
+    if not 0 < cell_points < patch_points < n:
+        raise ValueError(f"need 0 < cell_points < patch_points < N, got {cell_points}, {patch_points}, {n}")
+    from scipy.spatial import cKDTree
+
+    labels = bisect_cells(points, cell_points)
+    s = int(labels.max()) + 1
+    counts = np.bincount(labels, minlength=s)
+    centroids = np.stack([np.bincount(labels, weights=points[:, d], minlength=s) for d in range(3)], axis=1)
+    centroids /= counts[:, None]
+    to_centroid = np.linalg.norm(points - centroids[labels], axis=1)
+    by_cell = np.lexsort((np.arange(n), to_centroid, labels))
+    starts = np.searchsorted(labels[by_cell], np.arange(s + 1))
+    seeds = by_cell[starts[:-1]]
+    to_seed = np.linalg.norm(points - points[seeds[labels]], axis=1)
+    members = np.lexsort((np.arange(n), to_seed, labels))  # cell by cell, seed first
+    tree = cKDTree(points)
+    k = min(halo_neighbours, n)
+    dist, near = tree.query(points, k=k, workers=-1)
+    # point near[q, j] lies at dist[q, j] from cell labels[q]: a halo candidate of that cell
+    cell = np.repeat(labels, k)
+    cand, cand_d = near.ravel(), dist.ravel()
+    other = labels[cand] != cell
+    cell, cand, cand_d = cell[other], cand[other], cand_d[other]
+    order = np.lexsort((cand_d, cand, cell))  # nearest occurrence of each (cell, point) first
+    cell, cand, cand_d = cell[order], cand[order], cand_d[order]
+    first = np.ones(len(cell), bool)
+    first[1:] = (cell[1:] != cell[:-1]) | (cand[1:] != cand[:-1])
+    cell, cand, cand_d = cell[first], cand[first], cand_d[first]
+    order = np.lexsort((cand, cand_d, cell))
+    cell, cand = cell[order], cand[order]
+    halo_starts = np.searchsorted(cell, np.arange(s + 1))
+    patches = np.empty((s, patch_points), np.int64)
+    owned = np.zeros((s, patch_points), bool)
+    for c in range(s):
+        own = members[starts[c] : starts[c + 1]]
+        halo = cand[halo_starts[c] : halo_starts[c + 1]][: patch_points - len(own)]
+        rows = np.concatenate([own, halo])
+        if len(rows) < patch_points:
+            _, nearest = tree.query(points[seeds[c]], k=min(n, 2 * patch_points))
+            rows = np.concatenate([rows, nearest[~np.isin(nearest, rows)][: patch_points - len(rows)]])
+        patches[c] = rows
+        owned[c, : len(own)] = True
+    return CellTiling(seeds, patches, owned)
 
 
 def assign_owners(tiling: Tiling, n: int) -> np.ndarray:

@@ -26,7 +26,40 @@ def test_onnxruntime_matches_torch_on_random_patches(tiny_model):
     model, path = tiny_model
     report = check_parity(model, path, seed=5)
     assert report.max_abs_diff <= PARITY_TOLERANCE
-    assert report.patches == 4
+    assert report.patches == 5  # batches of 1 and 3 at the training width, one patch twice as wide
+
+
+def test_wide_patch_axis_matches_torch_and_is_described(tiny_model):
+    model, path = tiny_model
+    meta = {p.key: json.loads(p.value) for p in onnx.load(str(path)).metadata_props}
+    assert meta["wide_patches"]["multiple"] == 8 and meta["wide_patches"]["scale_points"] == 64
+    net = Model(path)
+    assert net.wide and net.max_patch_points == meta["wide_patches"]["max"] and net.patch_multiple == 8
+    for n in (64, 128, 200):
+        x = random_unit_patches(2, n, seed=n)
+        with torch.no_grad():
+            want = model(torch.from_numpy(x)).numpy()
+        out = net.run(x)
+        assert out.shape == (2, 4 * n, 3)
+        np.testing.assert_allclose(out, want, atol=PARITY_TOLERANCE)
+    with pytest.raises(ValueError, match="patches have 100 points; .* takes 64, or a multiple of 8 up to 8192"):
+        net.run(random_unit_patches(1, 100, seed=0))
+
+
+def test_network_reads_a_unit_patch_as_before_and_a_wider_patch_at_training_scale(tiny_model):
+    """The xyz channel is divided by the patch's extent: 1 for a unit-sphere patch (so the
+    outputs equal those of the formula without the division), and for a patch twice as
+    wide the channel sees the same positions as the same patch shrunk into the unit sphere."""
+    model, _ = tiny_model
+    x = torch.from_numpy(random_unit_patches(1, 64, seed=1))
+    f = torch.cat([*model.features(x), x], dim=-1)
+    with torch.no_grad():
+        h = torch.relu(model.expand1(f.reshape(-1, f.shape[-1]))).reshape(1, 64, 4, -1).transpose(1, 2)
+        h = torch.relu(torch.matmul(h, model.expand2_weight.unsqueeze(0)) + model.expand2_bias)
+        plain = model.reconstruct(h.reshape(1, 4 * 64, -1)) + (x.repeat(1, 4, 1) if model.config.residual else 0)
+        np.testing.assert_allclose(model(x).numpy(), plain.numpy(), atol=1e-6)
+        wide = model(2 * x)  # all the ball queries change, so only the shape and finiteness are checked
+    assert wide.shape == (1, 256, 3) and torch.isfinite(wide).all()
 
 
 def test_dynamic_batch_axis(tiny_model):

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -316,3 +318,55 @@ def test_a_noisy_model_of_another_rate_is_refused_when_it_is_loaded(tmp_path):
         upsample_points(noisy, net, noisy_model=other)
     with pytest.raises(InputError, match=r"^noisy_model must be a Model, a function returning one, or None, got str"):
         upsample_points(noisy, net, noisy_model="noisy.onnx")
+
+
+# ----------------------------------------------------------------------------- tiling choice
+
+def test_auto_tiling_uses_cells_for_large_clouds_of_a_wide_model_only(tiny_model):
+    from puup.pipeline import choose_tiling
+
+    _, path = tiny_model
+    net = Model(path)
+    assert net.wide
+    assert choose_tiling("auto", defaults.CELL_MIN_POINTS, net) == "cells"
+    assert choose_tiling("auto", defaults.CELL_MIN_POINTS - 1, net) == "balls"
+    assert choose_tiling("cells", 2000, net) == "cells"
+    assert choose_tiling("cells", defaults.CELL_PATCH_POINTS, net) == "balls"  # one patch holds it all
+    assert choose_tiling("balls", 10**6, net) == "balls"
+    with pytest.raises(InputError, match="must be one of auto, balls, cells, got 'tiles'"):
+        choose_tiling("tiles", 5000, net)
+
+
+def test_cells_are_refused_for_a_model_of_fixed_width(tmp_path, tiny_model):
+    import onnx
+
+    from puup.pipeline import choose_tiling
+
+    _, path = tiny_model
+    proto = onnx.load(str(path))
+    dims = proto.graph.input[0].type.tensor_type.shape.dim
+    dims[1].Clear()
+    dims[1].dim_value = 64  # the file of an older export: fixed patch width
+    fixed = tmp_path / "fixed.onnx"
+    onnx.save(proto, fixed)
+    net = Model(fixed, probe=False)
+    assert not net.wide
+    assert choose_tiling("auto", 10**6, net) == "balls"
+    with pytest.raises(InputError, match="cells needs a model that takes patches of 1024 points"):
+        upsample_points(sphere(3000), net, rate=4, tiling="cells")
+
+
+def test_cell_tiling_upsamples_to_exact_counts_deterministically(tiny_model):
+    _, path = tiny_model
+    net = Model(path)
+    p = sphere(3000)
+    a = upsample_points(p, net, rate=4, tiling="cells")
+    b = upsample_points(p, net, rate=4, tiling="cells", seed=1)
+    assert a.points.shape == (12_000, 3) and np.isfinite(a.points).all()
+    assert a.passes[0].patches == math.ceil(3000 / defaults.CELL_POINTS)
+    np.testing.assert_array_equal(a.points, upsample_points(p, net, rate=4, tiling="cells").points)
+    assert b.points.shape == a.points.shape
+    # outputs stay on the sphere's neighbourhood like the ball tiling's
+    balls = upsample_points(p, net, rate=4, tiling="balls")
+    ra, rb = np.linalg.norm(a.points, axis=1), np.linalg.norm(balls.points, axis=1)
+    assert abs(np.median(ra) - np.median(rb)) < 0.02

@@ -114,3 +114,62 @@ def fps_violation_prefix(points: np.ndarray, k: int) -> float:
         worst = max(worst, float(d[i:].max() - d[i]))
         d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
     return worst
+
+
+# ----------------------------------------------------------------------------- cell tiling
+
+from puup.tiling import bisect_cells, extract_cells  # noqa: E402
+
+
+@pytest.mark.parametrize("n,cell", [(5000, 800), (5001, 800), (20_000, 777), (1600, 800)])
+def test_bisection_gives_cells_of_equal_size(n, cell):
+    labels = bisect_cells(cloud(n, 3), cell)
+    sizes = np.bincount(labels)
+    s = math.ceil(n / cell)
+    assert len(sizes) == s and sizes.sum() == n
+    assert sizes.max() - sizes.min() <= 1 and sizes.max() <= cell
+
+
+def test_bisection_cells_are_compact():
+    # on the unit sphere, a cell of 1/25 of the area spans far less than the sphere
+    p = cloud(20_000, 4)
+    labels = bisect_cells(p, 800)
+    spans = [np.ptp(p[labels == c], axis=0).max() for c in range(labels.max() + 1)]
+    # the sphere is 2 across and a cap of 4 % of it ~0.8: cells are caps, not rings or bands
+    assert np.median(spans) < 0.85 and max(spans) < 1.2
+
+
+def test_cells_own_every_point_once_and_keep_over_three_quarters():
+    p = cloud(30_000, 5)
+    t = extract_cells(p, 1024, 800)
+    assert t.patches.shape == (38, 1024) and t.owned.shape == t.patches.shape
+    assert (np.bincount(t.patches[t.owned], minlength=len(p)) == 1).all()
+    assert len(p) / t.patches.size == pytest.approx(30_000 / (38 * 1024))  # 0.771 kept per evaluation
+    assert all(len(set(row)) == 1024 for row in t.patches)  # no point twice in a patch
+
+
+def test_a_cell_patch_is_its_cell_from_the_seed_out_then_its_nearest_halo():
+    p = cloud(10_000, 6)
+    t = extract_cells(p, 1024, 800)
+    labels = bisect_cells(p, 800)
+    for c in (0, 5, 12):
+        rows, own = t.patches[c], t.owned[c]
+        assert rows[0] == t.seeds[c] and own[0]
+        members = np.flatnonzero(labels == labels[t.seeds[c]])
+        assert set(rows[own]) == set(members) and own[: len(members)].all() and not own[len(members):].any()
+        d_seed = np.linalg.norm(p[rows[own]] - p[t.seeds[c]], axis=1)
+        assert (np.diff(d_seed) >= 0).all()
+        # the halo is (up to the reach of each point's 24 nearest) the points nearest the cell
+        d_cell = np.sqrt(((p[:, None] - p[members][None]) ** 2).sum(-1)).min(axis=1)
+        d_cell[members] = np.inf
+        halo = rows[~own]
+        nearest = np.argsort(d_cell)[: len(halo)]
+        assert len(np.intersect1d(nearest, halo)) >= 0.95 * len(halo)
+        assert d_cell[halo].max() < 2 * d_cell[nearest].max()
+
+
+def test_cells_refuse_sizes_that_cannot_tile():
+    with pytest.raises(ValueError, match="need 0 < cell_points < patch_points < N"):
+        extract_cells(cloud(1000), 1024, 800)
+    with pytest.raises(ValueError, match="need 0 < cell_points < patch_points < N"):
+        extract_cells(cloud(5000), 1024, 1024)

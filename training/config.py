@@ -145,6 +145,10 @@ class NetworkConfig:
                 f"{n}, {len(self.radii)}, {len(self.nsample)}, {len(self.mlps)}",
                 params=("level_divisors", "radii", "nsample", "mlps"),
             )
+        _require(all(d >= 1 for d in self.level_divisors)
+                 and all(b % a == 0 for a, b in zip(self.level_divisors[:-1], self.level_divisors[1:])),
+                 "level_divisors", "must be positive, each dividing the next (each level keeps a fraction of the "
+                 "previous level's points)", self.level_divisors)
         if self.num_points % self.level_divisors[-1]:
             raise ConfigError(f"{{num_points}} {self.num_points} must be divisible by {self.level_divisors[-1]}",
                               params=("num_points",))

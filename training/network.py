@@ -4,6 +4,13 @@ aggregation, feature expansion and coordinate reconstruction.
 Input contract: ``xyz: (B, N, 3) float32``, each patch normalised to the unit sphere and
 ordered by farthest point sampling, so the first N / d points are the FPS set of size
 N / d that set-abstraction level with divisor d uses as centroids.
+
+N is `config.num_points` in training, but nothing in the network fixes it: the centroid
+counts are taken from the input's size, and the xyz channel of the expansion is divided
+by the patch's extent (1 for a unit-sphere patch, so training is unchanged). A patch
+wider than the training patches, scaled so that its `num_points` points nearest the
+centre fill the unit sphere, is therefore read at the scale the network was trained at,
+with each point's position in it as the network knows it (puup/tiling.py, "cells").
 Output: ``(B, r * N, 3) float32`` in the same normalised frame; output row ``j * N + i``
 comes from expansion branch j applied to input point i.
 """
@@ -15,6 +22,9 @@ from torch import nn
 
 from training.config import NetworkConfig
 from training.ops import ball_query, group_points, three_interpolate
+
+# Smallest patch extent the xyz channel is divided by (a patch of coincident points).
+MIN_EXTENT = 1e-6
 
 
 def _he_init(layer: nn.Linear) -> nn.Linear:
@@ -43,18 +53,23 @@ def _pointwise(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 class SetAbstraction(nn.Module):
-    """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool."""
+    """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool.
 
-    def __init__(self, num_centroids: int, radius: float, nsample: int, in_channels: int, widths: tuple[int, ...]):
+    divisor: this level keeps the first 1 / divisor of the previous level's points (of
+    the patch, for the first level) as its centroids, so any input size divisible by the
+    product of the divisors works.
+    """
+
+    def __init__(self, divisor: int, radius: float, nsample: int, in_channels: int, widths: tuple[int, ...]):
         super().__init__()
-        self.num_centroids = num_centroids
+        self.divisor = divisor
         self.radius = radius
         self.nsample = nsample
         self.mlp = _mlp([in_channels + 3, *widths])
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz: (B, N, 3), features: (B, N, C) or None -> (B, S, 3) centroids, (B, S, C') features."""
-        centroids = xyz[:, : self.num_centroids]
+        centroids = xyz[:, : xyz.shape[1] // self.divisor]
         idx = ball_query(xyz, centroids, self.radius, self.nsample)
         grouped = group_points(xyz, features, centroids, idx)
         return centroids, _pointwise(self.mlp, grouped).amax(dim=2)
@@ -98,9 +113,10 @@ class PUNet(nn.Module):
         else:
             levels = []
             in_channels = 0
-            for n, radius, k, widths in zip(config.level_points, config.radii, config.nsample, config.mlps):
-                levels.append(SetAbstraction(n, radius, k, in_channels, widths))
-                in_channels = widths[-1]
+            previous = 1
+            for d, radius, k, widths in zip(config.level_divisors, config.radii, config.nsample, config.mlps):
+                levels.append(SetAbstraction(d // previous, radius, k, in_channels, widths))
+                in_channels, previous = widths[-1], d
             self.levels = nn.ModuleList(levels)
             # Levels 2..L: a 1x1 conv to C channels. It is applied before interpolating, which
             # is exact: the weights sum to one, so conv and weighted average commute, and the
@@ -156,7 +172,10 @@ class PUNet(nn.Module):
         """xyz: (B, N, 3) FPS-ordered unit-sphere patches -> (B, r * N, 3)."""
         b, n, _ = xyz.shape
         r = self.config.rate
-        f = torch.cat([*self.features(xyz), xyz], dim=-1)  # (B, N, 4 C + 3): 259 at the paper's sizes
+        # each point's position in its patch, in units of the patch's extent: the unit-sphere
+        # xyz itself for a training patch, and the same reading for a wider patch
+        extent = torch.sqrt((xyz * xyz).sum(-1)).amax(dim=1, keepdim=True).clamp_min(MIN_EXTENT).unsqueeze(-1)
+        f = torch.cat([*self.features(xyz), xyz / extent], dim=-1)  # (B, N, 4 C + 3): 259 at the paper's sizes
         h = torch.relu(_pointwise(self.expand1, f))  # (B, N, r * e1)
         h = h.reshape(b, n, r, -1).transpose(1, 2)  # (B, r, N, e1)
         h = torch.relu(torch.matmul(h, self.expand2_weight.unsqueeze(0)) + self.expand2_bias)  # (B, r, N, e2)

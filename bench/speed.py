@@ -286,8 +286,8 @@ def run_upsample(src: Path, extra: list[str], patch_size: int) -> dict:
     summary, wall, peak = run_puup_json(["upsample", str(src), "-o", str(out), "--force", "--quiet", *extra])
     out.unlink()
     stages = {k: sum(p[k] for p in summary["passes"]) for k in ("tiling_s", "network_s", "refine_s", "merge_s")}
-    # kept outputs per network evaluation: each input point's r outputs are kept once, out of r x patch size per patch
-    evaluated = sum(p["patches"] for p in summary["passes"]) * patch_size
+    # kept outputs per network evaluation: each input point's r outputs are kept once, out of r x patch width per patch
+    evaluated = sum(p["patches"] * p.get("patch_points", patch_size) for p in summary["passes"])
     kept = sum(p["n_in"] for p in summary["passes"]) / evaluated
     return {"wall_s": wall, "peak_mib": peak, "out": summary["output_points"], "n": summary["input_points"], "kept": kept,
             **stages}

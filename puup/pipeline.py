@@ -47,6 +47,14 @@ class PassStats:
     network_s: float = 0.0
     refine_s: float = 0.0
     merge_s: float = 0.0
+    # "balls" or "cells" (upsample_pass), and the rows of each patch the network ran on
+    tiling: str = "balls"
+    patch_points: int = 0
+
+    @property
+    def kept_per_evaluation(self) -> float:
+        """Kept outputs per network evaluation: input points / (patches x patch_points)."""
+        return self.n_in / (self.patches * self.patch_points) if self.patches and self.patch_points else 0.0
 
 
 @dataclass
@@ -203,7 +211,8 @@ def upsample_pass(
     after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
-    if choose_tiling(tiling, len(points), model) == "cells":
+    tiling = choose_tiling(tiling, len(points), model)
+    if tiling == "cells":
         tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
         owned, scale_rows = tiles.owned, model.patch_size
         batch_size = max(1, batch_size * model.patch_size // defaults.CELL_PATCH_POINTS)  # same points per call
@@ -242,6 +251,7 @@ def upsample_pass(
     stats = PassStats(
         len(points), n_out, total, len(candidates), float(cov.mean()), t_end - t0,
         tiling_s=t_tiled - t0, network_s=t_net - t_tiled, refine_s=t_refined - t_net, merge_s=t_end - t_refined,
+        tiling=tiling, patch_points=int(tiles.patches.shape[1]),
     )
     return merged, stats
 

@@ -20,6 +20,8 @@ CELL_MIN_POINTS = 8192
 # Each point's nearest points searched for its cell's halo (24 reach ~2.8 spacings; a halo
 # of 224 points around an 800-point cell is ~2.4 spacings thick, and a short one is filled).
 CELL_HALO_NEIGHBOURS = 24
+# Member points whose neighbour lists are built at once (~60 MB of lists at 24 neighbours).
+CELL_BLOCK_POINTS = 65_536
 # Points per network call with wide patches (BATCH_SIZE patches of 256: per point, a batch
 # of 2,048 points ran as fast as 8 patches of 256, and 8,192 points 1.3x slower).
 BATCH_POINTS = 2048

@@ -153,31 +153,36 @@ def extract_cells(
     members = np.lexsort((np.arange(n), to_seed, labels))  # cell by cell, seed first
     tree = cKDTree(points)
     k = min(halo_neighbours, n)
-    dist, near = tree.query(points, k=k, workers=-1)
-    # point near[q, j] lies at dist[q, j] from cell labels[q]: a halo candidate of that cell
-    cell = np.repeat(labels, k)
-    cand, cand_d = near.ravel(), dist.ravel()
-    other = labels[cand] != cell
-    cell, cand, cand_d = cell[other], cand[other], cand_d[other]
-    order = np.lexsort((cand_d, cand, cell))  # nearest occurrence of each (cell, point) first
-    cell, cand, cand_d = cell[order], cand[order], cand_d[order]
-    first = np.ones(len(cell), bool)
-    first[1:] = (cell[1:] != cell[:-1]) | (cand[1:] != cand[:-1])
-    cell, cand, cand_d = cell[first], cand[first], cand_d[first]
-    order = np.lexsort((cand, cand_d, cell))
-    cell, cand = cell[order], cand[order]
-    halo_starts = np.searchsorted(cell, np.arange(s + 1))
     patches = np.empty((s, patch_points), np.int64)
     owned = np.zeros((s, patch_points), bool)
-    for c in range(s):
-        own = members[starts[c] : starts[c + 1]]
-        halo = cand[halo_starts[c] : halo_starts[c + 1]][: patch_points - len(own)]
-        rows = np.concatenate([own, halo])
-        if len(rows) < patch_points:
-            _, nearest = tree.query(points[seeds[c]], k=min(n, 2 * patch_points))
-            rows = np.concatenate([rows, nearest[~np.isin(nearest, rows)][: patch_points - len(rows)]])
-        patches[c] = rows
-        owned[c, : len(own)] = True
+    # CELL_BLOCK_POINTS member points at a time, so the neighbour lists never hold the whole cloud
+    block = max(1, defaults.CELL_BLOCK_POINTS // max(1, int(counts.max())))
+    for lo in range(0, s, block):
+        hi = min(s, lo + block)
+        rows = members[starts[lo] : starts[hi]]
+        dist, near = tree.query(points[rows], k=k, workers=-1)
+        # point near[q, j] lies at dist[q, j] from cell labels[rows[q]]: a halo candidate of that cell
+        cell = np.repeat(labels[rows], k)
+        cand, cand_d = near.ravel(), dist.ravel()
+        other = labels[cand] != cell
+        cell, cand, cand_d = cell[other], cand[other], cand_d[other]
+        order = np.lexsort((cand_d, cand, cell))  # nearest occurrence of each (cell, point) first
+        cell, cand, cand_d = cell[order], cand[order], cand_d[order]
+        first = np.ones(len(cell), bool)
+        first[1:] = (cell[1:] != cell[:-1]) | (cand[1:] != cand[:-1])
+        cell, cand, cand_d = cell[first], cand[first], cand_d[first]
+        order = np.lexsort((cand, cand_d, cell))
+        cell, cand = cell[order], cand[order]
+        halo_starts = np.searchsorted(cell, np.arange(lo, hi + 1))
+        for c in range(lo, hi):
+            own = members[starts[c] : starts[c + 1]]
+            halo = cand[halo_starts[c - lo] : halo_starts[c - lo + 1]][: patch_points - len(own)]
+            row = np.concatenate([own, halo])
+            if len(row) < patch_points:
+                _, nearest = tree.query(points[seeds[c]], k=min(n, 2 * patch_points))
+                row = np.concatenate([row, nearest[~np.isin(nearest, row)][: patch_points - len(row)]])
+            patches[c] = row
+            owned[c, : len(own)] = True
     return CellTiling(seeds, patches, owned)
 
 

@@ -173,3 +173,14 @@ def test_cells_refuse_sizes_that_cannot_tile():
         extract_cells(cloud(1000), 1024, 800)
     with pytest.raises(ValueError, match="need 0 < cell_points < patch_points < N"):
         extract_cells(cloud(5000), 1024, 1024)
+
+
+def test_cells_come_out_the_same_whatever_the_block_of_neighbour_lists(monkeypatch):
+    from puup import defaults
+
+    p = cloud(12_000, 7)
+    whole = extract_cells(p, 1024, 800)
+    monkeypatch.setattr(defaults, "CELL_BLOCK_POINTS", 2000)  # two cells per block
+    blocks = extract_cells(p, 1024, 800)
+    np.testing.assert_array_equal(whole.patches, blocks.patches)
+    np.testing.assert_array_equal(whole.owned, blocks.owned)

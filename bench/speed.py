@@ -289,7 +289,9 @@ def run_upsample(src: Path, extra: list[str], patch_size: int) -> dict:
     # kept outputs per network evaluation: each input point's r outputs are kept once, out of r x patch width per patch
     evaluated = sum(p["patches"] * p.get("patch_points", patch_size) for p in summary["passes"])
     kept = sum(p["n_in"] for p in summary["passes"]) / evaluated
+    tilings = "+".join(dict.fromkeys(p.get("tiling", "balls") for p in summary["passes"]))  # the tiling each pass ran
     return {"wall_s": wall, "peak_mib": peak, "out": summary["output_points"], "n": summary["input_points"], "kept": kept,
+            "tilings": tilings,
             **stages}
 
 
@@ -388,24 +390,24 @@ def main() -> None:
     from puup.model import Model
 
     patch_size = Model(model_path, probe=False).patch_size
-    print("| input points | passes | engine | precision | spread | output points | wall s | input points/s | peak RSS MiB | kept outputs / evaluation | tiling s | network s | refinement s | merge s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| input points | passes | engine | precision | spread | tiling | output points | wall s | input points/s | peak RSS MiB | kept outputs / evaluation | tiling s | network s | refinement s | merge s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(s) for s in args.sizes.split(",") if s.strip()):
             src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
-            # (passes, precision, spreading iterations): fp32, int8 (with and without spreading), mixed bf16 (engine openvino)
-            # (passes, engine, precision, spreading iterations): the default first
-            runs = [(1, "onnxruntime", "fp32", SPREAD_ITERS)]
-            runs += [(2, "onnxruntime", "fp32", SPREAD_ITERS)] if n <= args.iters2_max else []
-            runs += [(1, "openvino", "fp32", SPREAD_ITERS)] if ov else []
-            runs += [(1, "onnxruntime", "int8", SPREAD_ITERS), (1, "onnxruntime", "int8", 0)] if int8.is_file() else []
-            runs += [(1, "openvino", "bf16", SPREAD_ITERS)] if bf16 else []
-            for iters, engine, precision, spread in runs:
+            # (passes, engine, precision, spreading iterations, tiling): the default first, then the ball
+            # tiling it replaced; int8 with and without spreading; OpenVINO (ball patches only) f32 and mixed bf16
+            runs = [(1, "onnxruntime", "fp32", SPREAD_ITERS, "auto"), (1, "onnxruntime", "fp32", SPREAD_ITERS, "balls")]
+            runs += [(2, "onnxruntime", "fp32", SPREAD_ITERS, "auto")] if n <= args.iters2_max else []
+            runs += [(1, "openvino", "fp32", SPREAD_ITERS, "auto")] if ov else []
+            runs += [(1, "onnxruntime", "int8", SPREAD_ITERS, "auto"), (1, "onnxruntime", "int8", 0, "auto")] if int8.is_file() else []
+            runs += [(1, "openvino", "bf16", SPREAD_ITERS, "auto")] if bf16 else []
+            for iters, engine, precision, spread, tiling in runs:
                 model = ["--model", str(int8 if precision == "int8" else model_path), "--engine", engine]
                 if precision == "bf16":
                     model += ["--precision", "bf16"]
-                r = run_upsample(src, ["--iters", str(iters), "--spread", str(spread), *model], patch_size)
-                print(f"| {r['n']:,} | {iters} | {engine} | {precision} | {spread} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | "
+                r = run_upsample(src, ["--iters", str(iters), "--spread", str(spread), "--tiling", tiling, *model], patch_size)
+                print(f"| {r['n']:,} | {iters} | {engine} | {precision} | {spread} | {r['tilings']} | {r['out']:,} | {r['wall_s']:.1f} | {r['n'] / r['wall_s']:,.0f} | "
                       f"{r['peak_mib']:.0f} | {r['kept']:.2f} | {r['tiling_s']:.1f} | {r['network_s']:.1f} | {r['refine_s']:.1f} | "
                       f"{r['merge_s']:.1f} |", flush=True)
     if not args.no_small_files:

@@ -167,6 +167,14 @@ def check_memory_for(plans: list[PassPlan], model_rate: int, *, rate: float | No
 TILINGS = ("auto", "balls", "cells")
 
 
+def fps_prefix(model: Model, patch_points: int) -> int:
+    """Rows of a patch that must be in FPS order: the largest centroid set below the whole
+    patch (patch_points / the first level divisor above 1, from the model's metadata);
+    the rest can follow in any order, and exact FPS costs O(patch_points x prefix)."""
+    divisors = [d for d in model.info.metadata.get("network", {}).get("level_divisors", []) if isinstance(d, int) and d > 1]
+    return patch_points // min(divisors) if divisors else patch_points
+
+
 def choose_tiling(tiling: str, n: int, model: Model) -> str:
     """The tiling a pass over `n` points runs: "balls" or "cells" (see `upsample_pass`).
     Raises InputError for an unknown name, or "cells" with a model or cloud that cannot."""
@@ -216,9 +224,10 @@ def upsample_pass(
         tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
         owned, scale_rows = tiles.owned, model.patch_size
         batch_size = max(1, batch_size * model.patch_size // defaults.CELL_PATCH_POINTS)  # same points per call
+        prefix = fps_prefix(model, defaults.CELL_PATCH_POINTS)
     else:
         tiles = extract_patches(points, model.patch_size, start=start)
-        owned, scale_rows = assign_owners(tiles, len(points)), None
+        owned, scale_rows, prefix = assign_owners(tiles, len(points)), None, None
     t_tiled = time.perf_counter()
     total = len(tiles.patches)
     r = model.rate
@@ -227,7 +236,7 @@ def upsample_pass(
     for lo in range(0, total, batch_size):
         rows = tiles.patches[lo : lo + batch_size]
         norm = normalise_patches(points[rows], scale_rows)
-        orders = [order_patch_fps(p) for p in norm.points]
+        orders = [order_patch_fps(p, prefix) for p in norm.points]
         ordered = np.stack([p[o] for p, o in zip(norm.points, orders)])
         out = denormalise_patches(model.run(ordered), norm.centres, norm.scales)  # (b, r * P, 3)
         # output row j * P + i comes from ordered input i; keep the rows of owned points

@@ -205,15 +205,18 @@ def assign_owners(tiling: Tiling, n: int) -> np.ndarray:
     return owned.reshape(s, p)
 
 
-def order_patch_fps(patch: np.ndarray) -> np.ndarray:
+def order_patch_fps(patch: np.ndarray, prefix: int | None = None) -> np.ndarray:
     """FPS order of one normalised patch (P, 3) float32, from index 0: (P,) int64, a
     permutation of the patch's rows.
 
     Once only exact duplicates are left, every distance is 0 and fpsample repeats an
     index it has already picked; the rows it never reached (duplicates of chosen points)
     are appended in index order, so every prefix is still an FPS set and no row is lost.
+    prefix: order only the first ``prefix`` rows by FPS (the network's centroid sets are
+    prefixes of at most P / 2 rows; exact FPS is O(P x prefix)) and append the others in
+    index order; None: all P.
     """
-    idx = sample_farthest_points(patch, len(patch), start=0, exact=True)
+    idx = sample_farthest_points(patch, len(patch) if prefix is None else min(prefix, len(patch)), start=0, exact=True)
     _, first = np.unique(idx, return_index=True)
     if len(first) == len(patch):
         return idx

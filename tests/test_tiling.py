@@ -184,3 +184,11 @@ def test_cells_come_out_the_same_whatever_the_block_of_neighbour_lists(monkeypat
     blocks = extract_cells(p, 1024, 800)
     np.testing.assert_array_equal(whole.patches, blocks.patches)
     np.testing.assert_array_equal(whole.owned, blocks.owned)
+
+
+def test_a_prefix_fps_order_is_the_full_order_cut_short():
+    p = cloud(1024, 8).astype(np.float32)
+    full, half = order_patch_fps(p), order_patch_fps(p, 512)
+    np.testing.assert_array_equal(half[:512], full[:512])
+    assert sorted(half) == list(range(1024))
+    np.testing.assert_array_equal(half[512:], np.sort(full[512:]))  # the rest in index order

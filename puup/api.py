@@ -44,7 +44,9 @@ class Upsampled:
     engine: the inference engine that ran the model (``"onnxruntime"`` or ``"openvino"``);
     noisy_model: the noise-trained model file that ran the first pass (the input was noisy),
     or None when ``model`` ran every pass; noise_ratio, noise_coherence: the input's noise
-    estimate (`puup.refine.NoiseEstimate`; None with ``denoise="off"``).
+    estimate (`puup.refine.NoiseEstimate`; None with ``denoise="off"``); tiling: the tiling
+    asked for (``"auto"``, ``"balls"`` or ``"cells"``; each pass's ``PassStats.tiling`` says
+    which one it ran).
     """
 
     points: np.ndarray
@@ -65,6 +67,15 @@ class Upsampled:
     engine: str = defaults.ENGINES[0]
     noisy_model: Path | None = None
     noise_coherence: float | None = None
+    tiling: str = "auto"
+
+    @property
+    def kept_per_evaluation(self) -> float:
+        """Kept outputs per network evaluation over every pass: the passes' input points /
+        their patches x patch_points (`puup.pipeline.PassStats.kept_per_evaluation`); 0.0
+        without passes."""
+        evaluated = sum(p.patches * p.patch_points for p in self.passes)
+        return sum(p.n_in for p in self.passes) / evaluated if evaluated else 0.0
 
     def to_open3d(self):
         """The points (and colours and normals, if carried) as an ``open3d.geometry.PointCloud``."""
@@ -83,10 +94,12 @@ class Upsampled:
         return {
             "input_points": self.input_points, "dropped_nonfinite": self.dropped_nonfinite,
             "output_points": len(self.points), "rate": self.rate, "model": str(self.model), "precision": self.precision,
-            "refine": self.refine, "spread": self.spread if self.refine else 0, "device": self.device, "engine": self.engine,
+            "refine": self.refine, "spread": self.spread if self.refine else 0, "tiling": self.tiling,
+            "device": self.device, "engine": self.engine,
             "noise_ratio": self.noise_ratio, "noise_coherence": self.noise_coherence, "denoise_k": self.denoise_k,
             "noisy_model": None if self.noisy_model is None else str(self.noisy_model),
-            "seconds": self.seconds, "passes": [vars(p) for p in self.passes], "attributes": sorted(self.attributes),
+            "seconds": self.seconds, "kept_per_evaluation": self.kept_per_evaluation,
+            "passes": [vars(p) for p in self.passes], "attributes": sorted(self.attributes),
         }  # fmt: skip
 
 
@@ -222,6 +235,13 @@ class Upsampler:
         """The total factor a call with these options gives: ``rate``, or the model's rate ** iters."""
         return float(rate) if rate is not None else float(self.rate ** (iters or 1))
 
+    def check_tiling(self, tiling: str) -> None:
+        """InputError naming ``tiling`` unless it is one of ``puup.pipeline.TILINGS`` that this
+        model can run (``"cells"`` needs a model that takes wide patches; `choose_tiling`)."""
+        from puup.pipeline import choose_tiling
+
+        choose_tiling(tiling, defaults.CELL_MIN_POINTS, self.model)  # a cloud large enough for any tiling
+
     def upsample(
         self,
         data: PointsLike,
@@ -236,6 +256,7 @@ class Upsampler:
         on_pass: Callable[[int, int, int], None] | None = None,
         on_batch: Callable[[int, int], None] | None = None,
         check_memory: bool = True,
+        tiling: str = "auto",
     ) -> Upsampled:
         """Upsample a cloud (see `PointsLike`) by ``rate`` in ``iters`` passes.
 
@@ -249,17 +270,21 @@ class Upsampler:
         intensity and normals of their nearest input point. on_pass(i, n, n_in) and
         on_batch(done, total) report progress. check_memory: refuse, before any work, a rate
         whose memory estimate exceeds what the machine has (``puup.pipeline.check_memory_for``).
+        tiling: how each pass cuts its input into patches: ``"auto"`` (cells from
+        defaults.CELL_MIN_POINTS points with a model that takes wide patches, balls below),
+        ``"balls"`` or ``"cells"`` (puup.pipeline.upsample_pass).
         """
         from puup.pipeline import carry_attributes as carry, upsample_points
 
         if not isinstance(spread, (int, np.integer)) or isinstance(spread, bool) or spread < 0:
             raise InputError(f"{{spread}} must be an integer >= 0, got {spread!r}", params=["spread"])
+        self.check_tiling(tiling)
         t0 = time.perf_counter()
         cloud = as_point_cloud(data)
         noisy = self.load_noisy_model if self.noisy_model_path is not None else None
         result = upsample_points(cloud.points, self.model, rate=rate, iters=iters, seed=seed, refine=refine, spread=spread,
                                  denoise=denoise, on_pass=on_pass, on_batch=on_batch, check_memory=check_memory,
-                                 noisy_model=noisy)
+                                 noisy_model=noisy, tiling=tiling)
         attributes = carry(cloud.points, cloud.attributes, result.points) if carry_attributes else {}
         total = rate if rate is not None else result.rate
         return Upsampled(
@@ -268,7 +293,7 @@ class Upsampler:
             noise_ratio=None if result.noise is None else float(result.noise.ratio), denoise_k=result.denoise_k,
             source=getattr(cloud, "source", None), engine=self.model.engine,
             noisy_model=self.noisy_model_path if result.noisy else None,
-            noise_coherence=None if result.noise is None else float(result.noise.coherence),
+            noise_coherence=None if result.noise is None else float(result.noise.coherence), tiling=tiling,
         )
 
     def check_output(self, input_path: str | Path, output_path: str | Path | None = None, *, rate: float | None = None,
@@ -298,6 +323,7 @@ class Upsampler:
 
         t0 = time.perf_counter()
         out = self.check_output(input_path, output_path, rate=options.get("rate"), iters=options.get("iters"), force=force)
+        self.check_tiling(options.get("tiling", "auto"))
         cloud = read_points(input_path)
         # new points stay within the input's extent: a LAS grid that cannot hold it fails now, not after the work
         check_point_output(out, force=force, points=cloud.points, source=cloud.source)

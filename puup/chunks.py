@@ -68,6 +68,9 @@ from puup.io.stream import read_blocks, stream_points
 
 # Format of manifest.json and index.json; a work folder of another version is not resumed.
 WORK_FORMAT_VERSION = 1
+# Arguments the manifest gained after WORK_FORMAT_VERSION 1, each with the value a run that did
+# not record it ran with, so a work folder of an earlier puup still resumes.
+LATER_ARGUMENTS = {"noisy_model": None, "tiling": "auto"}
 MANIFEST_NAME = "manifest.json"
 INDEX_NAME = "index.bin"
 INDEX_META_NAME = "index.json"
@@ -203,7 +206,10 @@ class UpsampleOptions:
     the resume manifest's arguments, as is the precision (None: the file's own; "bf16": mixed).
     noisy_model: the file of the noise-trained model a chunk whose own input is noisy runs
     on its first pass (upsample_points' noisy_model; None: never), part of the manifest's
-    arguments like the model; each worker loads it at its first noisy chunk."""
+    arguments like the model; each worker loads it at its first noisy chunk. tiling: how each
+    pass of each chunk cuts it into patches (upsample_points' tiling: under "auto" a chunk of
+    defaults.CELL_MIN_POINTS points or more, halo included, runs cells), part of the manifest's
+    arguments."""
 
     rate: float | None = None
     iters: int | None = None
@@ -218,6 +224,7 @@ class UpsampleOptions:
     engine: str = defaults.ENGINES[0]
     precision: str | None = None
     noisy_model: str | None = None
+    tiling: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -788,10 +795,10 @@ def run_chunk(spec: ChunkSpec) -> ChunkResult:
     try:
         result = upsample_points(
             points, model, rate=opts.rate, iters=opts.iters, seed=opts.seed, refine=opts.refine, spread=opts.spread,
-            denoise=opts.denoise, noisy_model=noisy_model,
+            denoise=opts.denoise, noisy_model=noisy_model, tiling=opts.tiling,
         )
         new, noisy = result.points, result.noisy
-    except InputError as exc:  # --rate, --iters and the noisy model were checked before: the chunk itself cannot be upsampled
+    except InputError as exc:  # the options and the noisy model were checked before: the chunk itself cannot be upsampled
         new, note = np.empty((0, 3)), f"not upsampled: {exc}"
     nearest = cKDTree(points).query(new, k=1, workers=opts.threads or -1)[1] if len(new) else np.empty(0, np.int64)
     keep = is_core[nearest]
@@ -1153,6 +1160,8 @@ class ChunkedResult:
     # the noise-trained model given (UpsampleOptions.noisy_model), and how many chunks' first pass ran it
     noisy_model: str | None = None
     noisy_chunks: int = 0
+    # the tiling asked of every chunk (UpsampleOptions.tiling)
+    tiling: str = "auto"
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -1189,7 +1198,7 @@ def upsample_file_chunked(
     finished chunks stay in `work_dir_for(output)` and a rerun resumes them.
     """
     from puup.model import Model
-    from puup.pipeline import plan_passes
+    from puup.pipeline import choose_tiling, plan_passes
 
     t0 = time.perf_counter()
     input, output = Path(input), Path(output)
@@ -1212,10 +1221,15 @@ def upsample_file_chunked(
         raise InputError(f"output folder {output.parent} does not exist; create it first")
     model = Model(model_path, device=options.device, engine=options.engine, precision=options.precision)
     plan_passes(defaults.MIN_POINTS, model.rate, rate=options.rate, iters=options.iters)  # validates --rate/--iters
+    choose_tiling(options.tiling, defaults.CELL_MIN_POINTS, model)  # validates --tiling (cells: against the model)
     noisy_stamp = {"noisy_model": None}
     if options.noisy_model is not None:
         # loaded here once, so a bad file or rate is an error now, not an empty part in every noisy chunk
         noisy = check_noisy_model(options.noisy_model, model, options)
+        try:  # it runs the first pass of the noisy chunks, with the same tiling
+            choose_tiling(options.tiling, defaults.CELL_MIN_POINTS, noisy)
+        except InputError as exc:
+            raise InputError(f"{{noisy_model}} {noisy.path}: {exc.template}", params=[*exc.params, "noisy_model"]) from None
         noisy_stat = Path(noisy.path).stat()
         noisy_stamp = {"noisy_model": str(Path(noisy.path).resolve()), "noisy_model_size": noisy_stat.st_size,
                        "noisy_model_mtime_ns": noisy_stat.st_mtime_ns}
@@ -1226,7 +1240,7 @@ def upsample_file_chunked(
         "model_size": model_stat.st_size, "model_mtime_ns": model_stat.st_mtime_ns, "output_format": part_suffix(output),
         "rate": options.rate, "iters": options.iters, "seed": options.seed, "refine": options.refine,
         "spread": options.spread, "denoise": options.denoise, "xyz_only": options.xyz_only, "engine": options.engine,
-        "precision": options.precision, **noisy_stamp,
+        "precision": options.precision, **noisy_stamp, "tiling": options.tiling,
         "puup": __version__,
     }  # fmt: skip
     if workers is not None and scheduler is not None:
@@ -1289,7 +1303,7 @@ def upsample_file_chunked(
         write_s=write_s, merge_s=merged.seconds, seconds=time.perf_counter() - t0,
         engine="in-process" if workers is None and scheduler is None else (f"LocalCluster({workers})" if workers else scheduler),
         worker_peak_rss_mib=peaks, notes=notes, inference_engine=options.engine, noisy_model=options.noisy_model,
-        noisy_chunks=sum(bool(manifest["chunks"][str(s.chunk_id)].get("noisy")) for s in specs),
+        noisy_chunks=sum(bool(manifest["chunks"][str(s.chunk_id)].get("noisy")) for s in specs), tiling=options.tiling,
     )  # fmt: skip
 
 
@@ -1340,7 +1354,8 @@ def _prepare(
 
 def _open_manifest(work: Path, input: Path, arguments: dict) -> dict:
     """The manifest of ``work`` (created with the folder for a new run). InputError when the
-    folder holds a run of an input that changed since, or of other arguments."""
+    folder holds a run of an input that changed since, or of other arguments (one without an
+    argument of LATER_ARGUMENTS ran with its value there)."""
     stamp = _input_stamp(input)
     path = work / MANIFEST_NAME
     if path.is_file():
@@ -1352,6 +1367,7 @@ def _open_manifest(work: Path, input: Path, arguments: dict) -> dict:
                 f"input {input} changed since the run in {work} began (size or modification time differ); "
                 f"delete {work} to start over"
             )
+        manifest["arguments"] = {**LATER_ARGUMENTS, **manifest["arguments"]}
         if manifest["arguments"] != arguments:
             changed = sorted(k for k in arguments if manifest["arguments"].get(k) != arguments[k])
             raise InputError(

@@ -199,6 +199,14 @@ def upsample(
         defaults.SPREAD_ITERS, "--spread", min=0, help="Iterations of the spreading step of --refine; 0 = project only.",
         rich_help_panel=MODEL_PANEL,
     ),
+    tiling: str = typer.Option(
+        "auto", "--tiling", help=f"How each pass cuts the cloud into patches: auto (cells from {defaults.CELL_MIN_POINTS:,} "
+        "points with a model that takes wide patches, as the bundled ones do under onnxruntime; balls below), balls (patches of the model's "
+        f"patch size, 256 points for the bundled ones, each point in about two), or cells (cells of up to "
+        f"{defaults.CELL_POINTS:,} points, each patch its cell plus the {defaults.CELL_PATCH_POINTS - defaults.CELL_POINTS:,} "
+        f"points nearest it: up to {defaults.CELL_POINTS / defaults.CELL_PATCH_POINTS:.2f} of the network's work kept).",
+        rich_help_panel=MODEL_PANEL,
+    ),
     denoise: str = typer.Option(
         "auto", "--denoise", help="auto: estimate the input's noise from its own local fits and, if it is noisy, move "
         "it onto wider fits and run --noisy-model on it or, without one, move it onto the clean model's fits before "
@@ -259,7 +267,7 @@ def upsample(
             return _upsample_many(
                 files, output, model=model, noisy_model=_parse_noisy_model(noisy_model), precision=precision, threads=threads,
                 device=device, engine=engine, rate=rate, iters=iters,
-                seed=seed, refine=refine, spread=spread, denoise=denoise, xyz_only=xyz_only, force=force,
+                seed=seed, refine=refine, spread=spread, tiling=tiling, denoise=denoise, xyz_only=xyz_only, force=force,
                 reconstruct=reconstruct, quiet=quiet, as_json=as_json, memory_check=memory_check,
                 chunked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)),
             )
@@ -272,13 +280,14 @@ def upsample(
         denoise = _parse_denoise(denoise)
         up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine,
                        noisy_model=_parse_noisy_model(noisy_model))
+        up.check_tiling(tiling)
         from puup.chunks import chunked_mode_note
 
         note = chunked_mode_note(input, asked=any(v is not None for v in (chunk_size, buffer, workers, scheduler)))
         if note is not None:
             return _upsample_chunked(
                 input, output, up.model, note, noisy_model=up.noisy_model_path, rate=rate, iters=iters, seed=seed,
-                refine=refine, spread=spread,
+                refine=refine, spread=spread, tiling=tiling,
                 denoise=denoise, threads=threads, xyz_only=xyz_only, force=force, reconstruct=reconstruct, quiet=quiet, as_json=as_json,
                 chunk_size=chunk_size, buffer=buffer, workers=workers, scheduler=scheduler,
             )
@@ -298,8 +307,8 @@ def upsample(
 
         try:
             done = up.upsample_file(input, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
-                                    refine=refine, spread=spread, denoise=denoise, on_pass=on_pass, on_batch=on_batch,
-                                    check_memory=memory_check)
+                                    refine=refine, spread=spread, tiling=tiling, denoise=denoise, on_pass=on_pass,
+                                    on_batch=on_batch, check_memory=memory_check)
         finally:
             if progress is not None:
                 progress.stop()
@@ -376,7 +385,7 @@ def _expand_inputs(inputs: list[Path]) -> list[Path]:
 
 
 def _upsample_many(files: list[Path], output: Optional[Path], *, model, noisy_model, precision, threads, device, engine, rate,
-                   iters, seed, refine, spread, denoise, xyz_only, force, reconstruct, quiet, as_json, memory_check,
+                   iters, seed, refine, spread, tiling, denoise, xyz_only, force, reconstruct, quiet, as_json, memory_check,
                    chunked) -> None:
     """`puup upsample A B ...` or a folder: one Upsampler (one engine session and one
     warm-up, and the noisy model loaded at the first noisy file) for every file; each output
@@ -393,6 +402,7 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, noisy_mo
     denoise = _parse_denoise(denoise)
     t0 = time.perf_counter()
     up = Upsampler(model, precision=precision, threads=threads, device=device, engine=engine, noisy_model=noisy_model)
+    up.check_tiling(tiling)
     total = up.output_rate(rate=rate, iters=iters)
     outs = [up.check_output(f, None if output is None else output / default_output_path(f, total).name, rate=rate,
                             iters=iters, force=force) for f in files]
@@ -408,7 +418,8 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, noisy_mo
         for f, out in zip(files, outs):
             try:
                 done = up.upsample_file(f, out, force=force, xyz_only=xyz_only, rate=rate, iters=iters, seed=seed,
-                                        refine=refine, spread=spread, denoise=denoise, check_memory=memory_check)
+                                        refine=refine, spread=spread, tiling=tiling, denoise=denoise,
+                                        check_memory=memory_check)
             except InputError as exc:
                 kept = f"; the {len(written)} finished outputs are kept" if written else ""
                 raise InputError(f"{f}: {exc.render()}{kept}") from None
@@ -438,7 +449,7 @@ def _upsample_many(files: list[Path], output: Optional[Path], *, model, noisy_mo
 
 
 def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, noisy_model, rate, iters, seed, refine, spread,
-                      denoise, threads, xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers,
+                      tiling, denoise, threads, xyz_only, force, reconstruct, quiet, as_json, chunk_size, buffer, workers,
                       scheduler) -> None:
     """`puup upsample` in chunks (puup.chunks): notes and a progress bar of chunks on stderr, the path or JSON on stdout."""
     from puup.chunks import UpsampleOptions, upsample_file_chunked
@@ -462,7 +473,7 @@ def _upsample_chunked(input: Path, output: Optional[Path], net, note: str, *, no
         if not quiet:
             (progress.console if progress is not None else err_console).print(escape(message), soft_wrap=True)
 
-    options = UpsampleOptions(rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, denoise=denoise,
+    options = UpsampleOptions(rate=rate, iters=iters, seed=seed, refine=refine, spread=spread, tiling=tiling, denoise=denoise,
                               xyz_only=xyz_only, threads=threads, device=net.device, engine=net.engine, precision=net.precision,
                               noisy_model=None if noisy_model is None else str(noisy_model))
     try:

@@ -61,3 +61,18 @@ def tiny_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "tiny.onnx"
     export_onnx(model, path, provenance={"data": "none", "note": "untrained test model"})
     return model, path
+
+
+@pytest.fixture(scope="session")
+def fixed_width_model(tiny_model, tmp_path_factory):
+    """Path of the tiny model with its point axis fixed at its patch size, as an older export
+    wrote it: a model that cannot take wide patches (no cell tiling)."""
+    import onnx
+
+    proto = onnx.load(str(tiny_model[1]))
+    dims = proto.graph.input[0].type.tensor_type.shape.dim
+    dims[1].Clear()
+    dims[1].dim_value = tiny_network_config().num_points
+    path = tmp_path_factory.mktemp("fixed") / "fixed.onnx"
+    onnx.save(proto, path)
+    return path

@@ -95,6 +95,7 @@ def test_bad_points_name_the_parameter(upsampler, data, message):
         ({"rate": 0.5}, r"^rate must be a number >= 1, got 0.5$"),
         ({"iters": 0}, r"^iters must be >= 1, got 0$"),
         ({"spread": -1}, r"^spread must be an integer >= 0, got -1$"),
+        ({"tiling": "tiles"}, r"^tiling must be one of auto, balls, cells, got 'tiles'$"),
     ],
 )
 def test_bad_options_name_the_parameter(upsampler, kwargs, message):
@@ -145,6 +146,58 @@ def test_upsample_file_checks_the_output_before_reading(upsampler, tmp_path):
         upsampler.upsample_file(cloud, tmp_path)
     res = runner.invoke(app, ["upsample", str(cloud), "-o", str(tmp_path)])
     assert res.exit_code == 2 and res.stderr.startswith(f"Error: -o {tmp_path} is a folder")
+
+
+# ----------------------------------------------------------------------------- tiling
+
+
+def test_tiling_reaches_the_pipeline_and_the_summary(upsampler):
+    from puup import defaults
+
+    pts = sphere(3000)
+    cells = upsampler.upsample(pts, tiling="cells")
+    assert np.array_equal(cells.points, upsample_points(pts, upsampler.model, tiling="cells").points)
+    assert cells.points.shape == (12_000, 3) and cells.tiling == "cells"
+    (stats,) = cells.passes
+    cell_count = -(-3000 // defaults.CELL_POINTS)  # 4 cells of 750 points
+    assert (stats.tiling, stats.patches, stats.patch_points) == ("cells", cell_count, defaults.CELL_PATCH_POINTS)
+    summary = cells.as_dict()
+    assert summary["tiling"] == "cells" and summary["passes"][0]["tiling"] == "cells"
+    assert summary["kept_per_evaluation"] == 3000 / (cell_count * defaults.CELL_PATCH_POINTS)
+    balls = upsampler.upsample(pts, tiling="balls")
+    assert balls.points.shape == (12_000, 3) and not np.array_equal(balls.points, cells.points)
+    assert (balls.passes[0].tiling, balls.passes[0].patch_points) == ("balls", upsampler.model.patch_size)
+    auto = upsampler.upsample(pts)  # below defaults.CELL_MIN_POINTS: the balls
+    assert auto.tiling == "auto" and auto.as_dict()["tiling"] == "auto" and np.array_equal(auto.points, balls.points)
+
+
+def test_auto_tiling_switches_to_cells_in_a_pass_of_enough_points(upsampler):
+    from puup import defaults
+
+    n = 2100  # the second pass sees 8,400 points, at least defaults.CELL_MIN_POINTS
+    out = upsampler.upsample(sphere(n), iters=2)
+    assert out.points.shape == (16 * n, 3) and [p.tiling for p in out.passes] == ["balls", "cells"]
+    assert 4 * n >= defaults.CELL_MIN_POINTS
+    evaluated = sum(p.patches * p.patch_points for p in out.passes)
+    assert out.as_dict()["kept_per_evaluation"] == pytest.approx((n + 4 * n) / evaluated)
+    assert out.passes[0].kept_per_evaluation < out.kept_per_evaluation < out.passes[1].kept_per_evaluation
+
+
+def test_cells_are_refused_before_reading_with_a_model_of_fixed_width(fixed_width_model, tmp_path, monkeypatch):
+    import puup.io
+
+    up = puup.Upsampler(fixed_width_model, threads=1, noisy_model=None)
+    with pytest.raises(puup.InputError, match=r"^tiling cells needs a model that takes patches of 1024 points .*"
+                                              r"use tiling balls$"):
+        up.upsample(sphere(3000), tiling="cells")
+    assert up.upsample(sphere(3000), tiling="auto").passes[0].tiling == "balls"
+    cloud = tmp_path / "scan.xyz"
+    np.savetxt(cloud, sphere(100))
+    monkeypatch.setattr(puup.io, "read_points", lambda *a, **k: pytest.fail("read before the options were checked"))
+    for tiling in ("cells", "tiles"):
+        with pytest.raises(puup.InputError, match=r"^tiling "):
+            up.upsample_file(cloud, tmp_path / "o.ply", tiling=tiling)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.xyz"]
 
 
 def test_evaluate_arrays_and_files_agree(tmp_path, shared_data):

@@ -1096,6 +1096,78 @@ def test_every_chunk_gets_the_denoise_option(tmp_path, cloud_file, tiny_path, mo
     assert len(seen) > 1 and set(seen) == {"off"}
 
 
+# ------------------------------------------------------------------ tiling
+
+
+def test_every_chunk_gets_the_tiling_option(tmp_path, cloud_file, tiny_path, monkeypatch):
+    import puup.pipeline as pipeline
+
+    seen = []
+    real = pipeline.upsample_points
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("tiling"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "upsample_points", spy)
+    result = run(cloud_file, tmp_path / "balls.ply", tiny_path, options=UpsampleOptions(tiling="balls"))
+    assert result.tiling == "balls" and result.as_dict()["tiling"] == "balls"
+    assert len(seen) == result.chunks == 4 and set(seen) == {"balls"}
+    # one chunk of all 1,500 points, more than a cell patch: cells and balls give other points, auto the balls'
+    one = {t: run(cloud_file, tmp_path / f"one_{t}.ply", tiny_path, chunk_size=200.0, options=UpsampleOptions(tiling=t))
+           for t in ("cells", "balls", "auto")}
+    assert [r.chunks for r in one.values()] == [1, 1, 1] and seen[4:] == ["cells", "balls", "auto"]
+    data = {t: r.output.read_bytes() for t, r in one.items()}
+    assert data["auto"] == data["balls"] != data["cells"]
+    assert one["cells"].output_points == one["balls"].output_points == 4 * 1500
+
+
+def test_the_manifest_holds_the_tiling_and_an_older_one_resumes_as_auto(tmp_path, reference_run, tiny_path):
+    src, data, _ = reference_run
+    out = tmp_path / "out.ply"
+    manifest_path = chunks.work_dir_for(out) / chunks.MANIFEST_NAME
+    with pytest.raises(PuupError):
+        run(src, out, tiny_path, options=UpsampleOptions(tiling="balls"), task=_fail_on(2, []))
+    assert json.loads(manifest_path.read_text())["arguments"]["tiling"] == "balls"
+    with pytest.raises(InputError, match=r"holds a run with other arguments \(tiling\); rerun with the same"):
+        run(src, out, tiny_path, options=UpsampleOptions(tiling="cells"))
+    # a manifest written before puup recorded the tiling (or the noisy model) ran auto (and none)
+    manifest = json.loads(manifest_path.read_text())
+    for key in chunks.LATER_ARGUMENTS:
+        del manifest["arguments"][key]
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match=r"holds a run with other arguments \(tiling\)"):
+        run(src, out, tiny_path, options=UpsampleOptions(tiling="balls"))
+    calls: list = []
+    result = run(src, out, tiny_path, task=_fail_on(-1, calls))
+    assert calls == [2] and result.resumed_chunks == 3 and result.tiling == "auto"
+    assert out.read_bytes() == data
+
+
+def test_a_bad_tiling_is_refused_before_any_chunk(tmp_path, cloud_file, tiny_path, fixed_width_model):
+    from model_files import repeat_model
+
+    out = tmp_path / "out.ply"
+    with pytest.raises(InputError, match=r"^tiling must be one of auto, balls, cells, got 'tiles'$"):
+        run(cloud_file, out, tiny_path, options=UpsampleOptions(tiling="tiles"))
+    with pytest.raises(InputError, match=r"^tiling cells needs a model that takes patches of 1024 points"):
+        run(cloud_file, out, fixed_width_model, options=UpsampleOptions(tiling="cells"))
+    fixed_noisy = repeat_model(tmp_path / "noisy.onnx")  # x4 like the tiny model; fixed patches of 16
+    with pytest.raises(InputError, match=r"^noisy_model .*noisy.onnx: tiling cells needs a model that takes patches"):
+        run(cloud_file, out, tiny_path, options=UpsampleOptions(tiling="cells", noisy_model=str(fixed_noisy)))
+    assert not out.exists() and not chunks.work_dir_for(out).exists()
+
+
+def test_cli_chunked_run_with_a_tiling(tmp_path, cloud_file, tiny_path):
+    res = invoke(cloud_file, "-m", tiny_path, "--chunk-size", 50, "--buffer", 20, "-o", tmp_path / "o.ply", "--json",
+                 "--tiling", "balls")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["tiling"] == "balls"
+    res = invoke(cloud_file, "-m", tiny_path, "--chunk-size", 50, "-o", tmp_path / "p.ply", "--tiling", "tiles")
+    assert res.exit_code == 2 and res.stderr.strip() == "Error: --tiling must be one of auto, balls, cells, got 'tiles'"
+    assert not (tmp_path / "p.ply").exists() and not chunks.work_dir_for(tmp_path / "p.ply").exists()
+
+
 # ------------------------------------------------------------------ the noisy model
 
 

@@ -273,6 +273,46 @@ def test_denoise_flag_values(cloud, tmp_path):
     assert res.exit_code == 0 and json.loads(res.stdout)["denoise_k"] == 0 and json.loads(res.stdout)["noise_ratio"] is None
 
 
+def test_tiling_option_reaches_every_pass(tmp_path):
+    from puup import defaults
+
+    src = write_xyz(tmp_path / "big.xyz", sphere(3000))
+    seen = {}
+    for tiling in ("cells", "balls", None):
+        out = tmp_path / f"{tiling}.xyz"
+        res = runner.invoke(app, ["upsample", str(src), "-o", str(out), "--json", *(["--tiling", tiling] if tiling else [])])
+        assert res.exit_code == 0, res.stderr
+        seen[tiling] = summary = json.loads(res.stdout)
+        assert summary["tiling"] == (tiling or "auto") and summary["output_points"] == 12_000 and count_points(out) == 12_000
+    assert [seen["cells"]["passes"][0][k] for k in ("tiling", "patches", "patch_points")] == ["cells", 4, defaults.CELL_PATCH_POINTS]
+    assert seen["cells"]["kept_per_evaluation"] == 3000 / (4 * defaults.CELL_PATCH_POINTS)
+    assert [seen["balls"]["passes"][0][k] for k in ("tiling", "patch_points")] == ["balls", 256]
+    assert seen[None]["passes"][0]["tiling"] == "balls"  # auto: 3,000 points are below defaults.CELL_MIN_POINTS
+    assert (tmp_path / "None.xyz").read_bytes() == (tmp_path / "balls.xyz").read_bytes() != (tmp_path / "cells.xyz").read_bytes()
+    many = tmp_path / "many"
+    many.mkdir()
+    other = write_xyz(tmp_path / "other.xyz", sphere(1500, seed=1))
+    res = runner.invoke(app, ["upsample", str(src), str(other), "-o", str(many), "--tiling", "cells", "--json", "--quiet"])
+    assert res.exit_code == 0, res.stderr
+    files = json.loads(res.stdout)["files"]
+    assert [(f["tiling"], f["passes"][0]["tiling"], f["output_points"]) for f in files] == [("cells", "cells", 12_000),
+                                                                                           ("cells", "cells", 6_000)]
+    assert (many / "big_x4.xyz").read_bytes() == (tmp_path / "cells.xyz").read_bytes()
+
+
+def test_bad_tiling_exits_2_one_line_no_file(cloud, tmp_path, fixed_width_model):
+    out = tmp_path / "o.xyz"
+    other = write_xyz(tmp_path / "b.xyz", sphere(100, seed=1))
+    for args in (["-o", str(out)], [str(other)]):  # one file; several (checked before the first is read)
+        res = runner.invoke(app, ["upsample", str(cloud), *args, "--tiling", "tiles"])
+        assert res.exit_code == 2 and res.stderr.strip() == "Error: --tiling must be one of auto, balls, cells, got 'tiles'"
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["b.xyz", "scan.xyz"]
+    res = runner.invoke(app, ["upsample", str(cloud), "-o", str(out), "--model", str(fixed_width_model), "--tiling", "cells"])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert res.stderr.startswith("Error: --tiling cells needs a model that takes patches of 1024 points")
+    assert res.stderr.strip().endswith("use --tiling balls") and not out.exists()
+
+
 def test_several_inputs_and_folders_share_one_session(tmp_path):
     src = tmp_path / "scans"
     src.mkdir()

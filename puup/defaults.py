@@ -11,7 +11,7 @@ Modules import from here instead of burying numbers in code.
 # largest disks tied midpoint's instead of beating it (docs/benchmarks.md), so 2 stays.
 PATCH_OVERLAP = 2.0
 # Cell tiling (puup/tiling.py, extract_cells) for models that take wide patches: patches of
-# CELL_PATCH_POINTS rows around cells of at most CELL_POINTS, so at least 0.78 of the network's
+# CELL_PATCH_POINTS rows around cells of at most CELL_POINTS, so up to 0.78 of the network's
 # outputs are kept (0.45-0.5 with balls); used for clouds of CELL_MIN_POINTS points or more.
 # Chosen on the val meshes (docs/benchmarks.md, "Cell tiling").
 CELL_PATCH_POINTS = 1024

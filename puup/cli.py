@@ -536,6 +536,8 @@ def info(
             ("rate", f"x{meta['rate']}"),
             ("precision", net.info.precision),
             ("patch size", f"{meta['patch_size']} points in, {meta['rate'] * meta['patch_size']} out"),
+            ("wide patches", f"multiples of {net.patch_multiple} points up to {net.max_patch_points:,} (--tiling cells)"
+             if net.wide else "no: ball tiling only"),
             ("normalisation", meta["normalisation"].get("type")),
             ("input ordering", meta["input_ordering"].get("type")),
             ("radii", meta["network"].get("radii")),

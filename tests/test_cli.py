@@ -164,6 +164,14 @@ def test_info_prints_metadata_json():
     assert meta["rate"] == 4 and meta["puup_format_version"] == 1
 
 
+def test_info_says_whether_a_model_takes_wide_patches(fixed_width_model):
+    res = runner.invoke(app, ["info"], terminal_width=200)
+    assert res.exit_code == 0 and "multiples of 8 points up to 8,192 (--tiling cells)" in res.stdout
+    assert json.loads(runner.invoke(app, ["info", "--json"]).stdout)["wide_patches"]["scale_points"] == 256
+    res = runner.invoke(app, ["info", str(fixed_width_model)], terminal_width=200)
+    assert res.exit_code == 0 and "no: ball tiling only" in res.stdout
+
+
 def test_info_missing_model_exits_2(tmp_path):
     res = runner.invoke(app, ["info", str(tmp_path / "none.onnx")])
     assert res.exit_code == 2

@@ -110,7 +110,9 @@ def test_split_cuts_at_the_layers_with_weights(ov):
                    node.get_output_element_type(0).is_real() for node in geometry.get_ordered_ops())  # fmt: skip
     matmuls = [n for n in output.get_ordered_ops() if n.get_type_name() == "MatMul"]
     assert len(matmuls) == 1 and list(matmuls[0].get_output_partial_shape(0))[-1] == 3  # the layer that writes xyz
-    assert split.sources[0] == [None] and split.sources[1].count(None) == 1  # the expansion's concat reads the xyz
+    # the expansion's concat reads the xyz divided by the patch extent, which the geometry part computes in
+    # float32 (training/network.py): the layers never read the network's input directly
+    assert split.sources[0] == [None] and split.sources[1].count(None) == 0
     for k, (m, _) in enumerate(split.parts):
         assert len(split.sources[k]) == len(m.inputs)
         assert all(s is None or (s[0] < k and s[1] < len(split.parts[s[0]][0].outputs)) for s in split.sources[k])

@@ -70,7 +70,8 @@ from puup.io.stream import read_blocks, stream_points
 WORK_FORMAT_VERSION = 1
 # Arguments the manifest gained after WORK_FORMAT_VERSION 1, each with the value a run that did
 # not record it ran with, so a work folder of an earlier puup still resumes.
-LATER_ARGUMENTS = {"noisy_model": None, "tiling": "auto"}
+# (A run from before the tiling was recorded cut every chunk into balls: the cell tiling did not exist.)
+LATER_ARGUMENTS = {"noisy_model": None, "tiling": "balls"}
 MANIFEST_NAME = "manifest.json"
 INDEX_NAME = "index.bin"
 INDEX_META_NAME = "index.json"

@@ -1122,7 +1122,7 @@ def test_every_chunk_gets_the_tiling_option(tmp_path, cloud_file, tiny_path, mon
     assert one["cells"].output_points == one["balls"].output_points == 4 * 1500
 
 
-def test_the_manifest_holds_the_tiling_and_an_older_one_resumes_as_auto(tmp_path, reference_run, tiny_path):
+def test_the_manifest_holds_the_tiling_and_an_older_one_resumes_as_balls(tmp_path, reference_run, tiny_path):
     src, data, _ = reference_run
     out = tmp_path / "out.ply"
     manifest_path = chunks.work_dir_for(out) / chunks.MANIFEST_NAME
@@ -1131,16 +1131,16 @@ def test_the_manifest_holds_the_tiling_and_an_older_one_resumes_as_auto(tmp_path
     assert json.loads(manifest_path.read_text())["arguments"]["tiling"] == "balls"
     with pytest.raises(InputError, match=r"holds a run with other arguments \(tiling\); rerun with the same"):
         run(src, out, tiny_path, options=UpsampleOptions(tiling="cells"))
-    # a manifest written before puup recorded the tiling (or the noisy model) ran auto (and none)
+    # a manifest written before puup recorded the tiling (or the noisy model) ran balls (and none)
     manifest = json.loads(manifest_path.read_text())
     for key in chunks.LATER_ARGUMENTS:
         del manifest["arguments"][key]
     manifest_path.write_text(json.dumps(manifest))
     with pytest.raises(InputError, match=r"holds a run with other arguments \(tiling\)"):
-        run(src, out, tiny_path, options=UpsampleOptions(tiling="balls"))
+        run(src, out, tiny_path)  # auto could cut its remaining chunks into cells
     calls: list = []
-    result = run(src, out, tiny_path, task=_fail_on(-1, calls))
-    assert calls == [2] and result.resumed_chunks == 3 and result.tiling == "auto"
+    result = run(src, out, tiny_path, options=UpsampleOptions(tiling="balls"), task=_fail_on(-1, calls))
+    assert calls == [2] and result.resumed_chunks == 3 and result.tiling == "balls"
     assert out.read_bytes() == data
 
 

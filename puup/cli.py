@@ -201,7 +201,7 @@ def upsample(
     ),
     tiling: str = typer.Option(
         "auto", "--tiling", help=f"How each pass cuts the cloud into patches: auto (cells from {defaults.CELL_MIN_POINTS:,} "
-        "points with a model that takes wide patches, as the bundled ones do under onnxruntime; balls below), balls (patches of the model's "
+        "points with a model that takes wide patches, as the bundled ones do; balls below), balls (patches of the model's "
         f"patch size, 256 points for the bundled ones, each point in about two), or cells (cells of up to "
         f"{defaults.CELL_POINTS:,} points, each patch its cell plus the {defaults.CELL_PATCH_POINTS - defaults.CELL_POINTS:,} "
         f"points nearest it: up to {defaults.CELL_POINTS / defaults.CELL_PATCH_POINTS:.2f} of the network's work kept).",

@@ -520,8 +520,6 @@ class Model:
         wide = self.info.metadata.get("wide_patches")
         if len(shapes) == 1 and shapes[0][-2:] == [None, 3] and wide is not None:
             self.max_patch_points, self.patch_multiple = _wide_limits(wide, self.info.patch_size, self.path)
-            if engine == "openvino":  # measured with onnxruntime only: OpenVINO keeps the training width
-                self.max_patch_points = self.patch_multiple = self.info.patch_size
         elif len(shapes) != 1 or shapes[0][-2:] != [self.info.patch_size, 3]:
             raise InputError(f"model {self.path}: input {shapes} does not match patch_size={self.info.patch_size}")
         if bf16 and self.info.precision != "fp32":

@@ -185,8 +185,7 @@ def choose_tiling(tiling: str, n: int, model: Model) -> str:
         return "cells" if fits and n >= defaults.CELL_MIN_POINTS else "balls"
     if tiling == "cells" and not fits:
         raise InputError(f"{{tiling}} cells needs a model that takes patches of {defaults.CELL_PATCH_POINTS} points "
-                         f"(re-export it with `python -m export --from-onnx`) and the onnxruntime engine; "
-                         "use {tiling} balls", params=["tiling"])
+                         f"(re-export it with `python -m export --from-onnx`); use {{tiling}} balls", params=["tiling"])
     if tiling == "cells" and n <= defaults.CELL_PATCH_POINTS:
         return "balls"  # one patch holds the whole cloud: nothing to cut
     return tiling

@@ -129,6 +129,15 @@ def test_any_batch_size_runs_and_repeats_bit_for_bit(models, batch):
     assert row_diffs(out, ort.run(x)).max() < BF16_MAX_DIFF
 
 
+def test_wide_patches_run_in_mixed_precision_too(models):
+    ort, _, bf16 = models
+    assert bf16.wide
+    x = sheet_patches(2, 1024, seed=4)
+    out = bf16.run(x)
+    assert out.shape == (2, ort.rate * 1024, 3)
+    assert row_diffs(out, ort.run(x)).max() < BF16_MAX_DIFF
+
+
 def test_same_bits_for_any_thread_count(models):
     bf16 = models[2]
     x = sheet_patches(8, bf16.patch_size, seed=1)

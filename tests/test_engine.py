@@ -110,6 +110,25 @@ def test_any_batch_size_runs(both, batch):
     assert np.abs(out - ort.run(x)).max() < defaults.ENGINE_TOLERANCE
 
 
+@pytest.mark.parametrize("width", [512, 1024])
+def test_wide_patches_match(both, width):
+    ort, ovm = both
+    assert ovm.wide and ovm.max_patch_points == ort.max_patch_points
+    x = sheet_patches(2, width, seed=width)
+    out = ovm.run(x)
+    assert out.shape == (2, ort.rate * width, 3)
+    assert np.abs(out - ort.run(x)).max() < defaults.ENGINE_TOLERANCE
+
+
+def test_cell_tiling_runs_the_same_in_both_engines(both):
+    ort, ovm = both
+    pts = sphere(3000)
+    a = upsample_points(pts, ort, tiling="cells")
+    b = upsample_points(pts, ovm, tiling="cells")
+    assert a.passes[0].tiling == b.passes[0].tiling == "cells"
+    assert np.abs(a.points - b.points).max() < PIPELINE_TOLERANCE
+
+
 def test_same_bits_for_any_thread_count(both):
     _, one = both
     x = sheet_patches(8, one.patch_size, seed=1)

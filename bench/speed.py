@@ -396,7 +396,7 @@ def main() -> None:
         for n in (int(s) for s in args.sizes.split(",") if s.strip()):
             src = dense_cloud(n, Path(tmp) / f"dense_{n}.ply")
             # (passes, engine, precision, spreading iterations, tiling): the default first, then the ball
-            # tiling it replaced; int8 with and without spreading; OpenVINO (ball patches only) f32 and mixed bf16
+            # tiling it replaced; int8 with and without spreading; OpenVINO f32 and mixed bf16
             runs = [(1, "onnxruntime", "fp32", SPREAD_ITERS, "auto"), (1, "onnxruntime", "fp32", SPREAD_ITERS, "balls")]
             runs += [(2, "onnxruntime", "fp32", SPREAD_ITERS, "auto")] if n <= args.iters2_max else []
             runs += [(1, "openvino", "fp32", SPREAD_ITERS, "auto")] if ov else []

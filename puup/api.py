@@ -237,10 +237,10 @@ class Upsampler:
 
     def check_tiling(self, tiling: str) -> None:
         """InputError naming ``tiling`` unless it is one of ``puup.pipeline.TILINGS`` that this
-        model can run (``"cells"`` needs a model that takes wide patches; `choose_tiling`)."""
-        from puup.pipeline import choose_tiling
+        model can run (``"cells"`` needs a model that takes wide patches; `puup.pipeline.check_tiling`)."""
+        from puup.pipeline import check_tiling
 
-        choose_tiling(tiling, defaults.CELL_MIN_POINTS, self.model)  # a cloud large enough for any tiling
+        check_tiling(tiling, self.model)
 
     def upsample(
         self,

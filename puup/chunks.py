@@ -1199,7 +1199,7 @@ def upsample_file_chunked(
     finished chunks stay in `work_dir_for(output)` and a rerun resumes them.
     """
     from puup.model import Model
-    from puup.pipeline import choose_tiling, plan_passes
+    from puup.pipeline import check_tiling, plan_passes
 
     t0 = time.perf_counter()
     input, output = Path(input), Path(output)
@@ -1222,13 +1222,13 @@ def upsample_file_chunked(
         raise InputError(f"output folder {output.parent} does not exist; create it first")
     model = Model(model_path, device=options.device, engine=options.engine, precision=options.precision)
     plan_passes(defaults.MIN_POINTS, model.rate, rate=options.rate, iters=options.iters)  # validates --rate/--iters
-    choose_tiling(options.tiling, defaults.CELL_MIN_POINTS, model)  # validates --tiling (cells: against the model)
+    check_tiling(options.tiling, model)  # validates --tiling (cells: against the model)
     noisy_stamp = {"noisy_model": None}
     if options.noisy_model is not None:
         # loaded here once, so a bad file or rate is an error now, not an empty part in every noisy chunk
         noisy = check_noisy_model(options.noisy_model, model, options)
         try:  # it runs the first pass of the noisy chunks, with the same tiling
-            choose_tiling(options.tiling, defaults.CELL_MIN_POINTS, noisy)
+            check_tiling(options.tiling, noisy)
         except InputError as exc:
             raise InputError(f"{{noisy_model}} {noisy.path}: {exc.template}", params=[*exc.params, "noisy_model"]) from None
         noisy_stat = Path(noisy.path).stat()

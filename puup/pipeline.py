@@ -175,17 +175,24 @@ def fps_prefix(model: Model, patch_points: int) -> int:
     return patch_points // min(divisors) if divisors else patch_points
 
 
-def choose_tiling(tiling: str, n: int, model: Model) -> str:
-    """The tiling a pass over `n` points runs: "balls" or "cells" (see `upsample_pass`).
-    Raises InputError for an unknown name, or "cells" with a model or cloud that cannot."""
+def check_tiling(tiling: str, model: Model) -> bool:
+    """Whether `model` can run cell patches; InputError for an unknown `tiling`, or for
+    "cells" with a model that cannot (whatever the cloud's size)."""
     if tiling not in TILINGS:
         raise InputError(f"{{tiling}} must be one of {', '.join(TILINGS)}, got {tiling!r}", params=["tiling"])
     fits = getattr(model, "wide", False) and model.max_patch_points >= defaults.CELL_PATCH_POINTS
-    if tiling == "auto":
-        return "cells" if fits and n >= defaults.CELL_MIN_POINTS else "balls"
     if tiling == "cells" and not fits:
         raise InputError(f"{{tiling}} cells needs a model that takes patches of {defaults.CELL_PATCH_POINTS} points "
                          f"(re-export it with `python -m export --from-onnx`); use {{tiling}} balls", params=["tiling"])
+    return fits
+
+
+def choose_tiling(tiling: str, n: int, model: Model) -> str:
+    """The tiling a pass over `n` points runs: "balls" or "cells" (see `upsample_pass`).
+    Raises InputError as `check_tiling` does."""
+    fits = check_tiling(tiling, model)
+    if tiling == "auto":
+        return "cells" if fits and n >= defaults.CELL_MIN_POINTS else "balls"
     if tiling == "cells" and n <= defaults.CELL_PATCH_POINTS:
         return "balls"  # one patch holds the whole cloud: nothing to cut
     return tiling
@@ -335,7 +342,7 @@ def upsample_points(
     """
     check_points(points)
     n = len(points)
-    choose_tiling(tiling, n, model)  # an unknown name, or cells with a model that cannot, fails before any work
+    check_tiling(tiling, model)  # an unknown name, or cells with a model that cannot, fails before any work
     if n < defaults.MIN_POINTS:
         raise InputError(f"the cloud has {n} finite points; puup needs at least {defaults.MIN_POINTS}")
     if np.ptp(points, axis=0).max() <= defaults.MIN_PATCH_RADIUS:

@@ -9,6 +9,9 @@ Merge rule: each input point is *owned* by the patch in which it ranks nearest t
 seed (deepest inside), and only the owner's r outputs of that point are kept, so every
 point contributes exactly r candidates, all from a patch that saw it from the inside.
 The pooled candidates are then reduced by farthest point sampling to the exact count.
+Pooling every patch's outputs instead lets FPS, which always picks the most isolated
+candidates first, collect the strays that patches produce at their rims: on the val
+meshes that doubled the Chamfer distance (docs/benchmarks.md).
 
 Cell tiling (`extract_cells`, for models that take wide patches): the ball rule above runs
 each point through the network about twice (coverage 2: FPS balls cannot cover a surface
@@ -19,9 +22,6 @@ cells of 800 and patches of 1,024 points, 78 % of the network's work is kept. Th
 scaled by its model-patch_size points nearest the seed (`normalise_patches(scale_rows=)`),
 so the network sees its training scale, and the halo gives owned points as much context on
 every side as a ball patch gives its owned points (docs/benchmarks.md, "Cell tiling").
-Pooling every patch's outputs instead lets FPS, which always picks the most isolated
-candidates first, collect the strays that patches produce at their rims: on the val
-meshes that doubled the Chamfer distance (docs/benchmarks.md).
 """
 
 from __future__ import annotations

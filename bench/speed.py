@@ -158,6 +158,25 @@ def scan_patches(path: Path, size: int, count: int) -> np.ndarray:
     return np.stack([p[order_patch_fps(p)] for p in norm.points])
 
 
+def scan_cell_patches(path: Path) -> np.ndarray:
+    """Every cell patch `puup upsample` cuts from a point file (the cell tiling of passes of
+    defaults.CELL_MIN_POINTS points or more), normalised and ordered as the network gets them:
+    ``(cells, defaults.CELL_PATCH_POINTS, 3) float32``."""
+    from puup import defaults
+    from puup.geometry import normalise_patches
+    from puup.io import read_points
+    from puup.model import Model
+    from puup.pipeline import fps_prefix
+    from puup.tiling import extract_cells, order_patch_fps
+
+    points = read_points(path).points
+    tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
+    net = Model(probe=False)
+    norm = normalise_patches(points[tiles.patches], net.patch_size)
+    prefix = fps_prefix(net, defaults.CELL_PATCH_POINTS)
+    return np.stack([p[order_patch_fps(p, prefix)] for p in norm.points])
+
+
 def _openvino_runner(path: Path, precision: str):
     """``(run, the precision OpenVINO used)`` of a file compiled as puup compiles it but with
     another inference precision for the whole graph (puup offers f32, and bf16 only with the
@@ -173,18 +192,28 @@ def _openvino_runner(path: Path, precision: str):
     return (lambda x: request.infer({0: x})[0]), compiled.get_property("INFERENCE_PRECISION_HINT").to_string()
 
 
-def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, rounds: int = ENGINE_ROUNDS) -> list[dict]:
+def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, rounds: int = ENGINE_ROUNDS,
+                 cells: bool = False) -> list[dict]:
     """One row per engine setting: median ms per patch over ``rounds`` x ``repeats`` calls on the
     same batch of BATCH patches of the example scan (the engines take turns each round), and
     the largest |output - onnxruntime fp32| over ENGINE_COMPARE_PATCHES of its patches (and the
     99.9th percentile of the rows' largest), with the count of output rows off by more than
-    defaults.ENGINE_TOLERANCE."""
+    defaults.ENGINE_TOLERANCE. cells: the scan's cell patches instead (`scan_cell_patches`,
+    defaults.CELL_PATCH_POINTS points each), in batches of the pipeline's size for them
+    (defaults.BATCH_POINTS points), every one compared."""
     from puup.defaults import ENGINE_TOLERANCE
     from puup.errors import InputError
     from puup.model import Model
 
+    from puup import defaults
+
     ref = Model(model_path)
-    x = scan_patches(EXAMPLE_SCAN, ref.patch_size, ENGINE_COMPARE_PATCHES)
+    if cells:
+        x = scan_cell_patches(EXAMPLE_SCAN)
+        batch_size = max(1, defaults.BATCH_POINTS // x.shape[1])
+    else:
+        x = scan_patches(EXAMPLE_SCAN, ref.patch_size, ENGINE_COMPARE_PATCHES)
+        batch_size = BATCH
     rows = [{"engine": "onnxruntime fp32", "run": ref.run, "note": "reference (the default)"}]
     if int8_path.is_file():
         rows.append({"engine": "onnxruntime int8", "run": Model(int8_path).run, "note": "--precision int8", "int8": True})
@@ -207,54 +236,67 @@ def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, r
         if int8_path.is_file():
             run, used = _openvino_runner(int8_path, "f32")
             rows.append({"engine": "openvino, int8 file", "run": run, "note": "refused by puup: information only", "int8": True})
-    expected = np.concatenate([ref.run(x[lo : lo + BATCH]) for lo in range(0, len(x), BATCH)])
+    expected = np.concatenate([ref.run(x[lo : lo + batch_size]) for lo in range(0, len(x), batch_size)])
     for row in rows:
-        out = np.concatenate([row["run"](x[lo : lo + BATCH]) for lo in range(0, len(x), BATCH)])
+        out = np.concatenate([row["run"](x[lo : lo + batch_size]) for lo in range(0, len(x), batch_size)])
         diff = np.abs(out - expected).max(axis=2)
         row.update(max_diff=float(diff.max()), q999_diff=float(np.quantile(diff, 0.999)),
                    tie_rows=int((diff > ENGINE_TOLERANCE).sum()), rows=diff.size, times=[])
-    batch = x[:BATCH]
+    batch = x[:batch_size]
     for _ in range(rounds):
         for row in rows:
             row["times"] += _time_block(lambda f=row["run"]: f(batch), repeats)
     for row in rows:
-        row["ms_per_patch"] = statistics.median(row.pop("times")) / BATCH * 1e3
+        row["ms_per_patch"] = statistics.median(row.pop("times")) / batch_size * 1e3
+        row["patch_points"], row["batch"] = int(x.shape[1]), batch_size
         del row["run"]
     return rows
 
 
 def print_engine_table(model_path: Path, int8_path: Path, *, repeats: int, rounds: int, peak: float | None) -> None:
-    """The engine table (issue 13) as markdown, with the load average before and after it."""
+    """The engine tables (issue 13) as markdown, with the load average before and after each:
+    the training width's ball patches, then the cell patches the default runs from
+    defaults.CELL_MIN_POINTS points (GFLOP/s counted from the multiply-adds per point, which
+    the wide patches keep: the levels keep the same fractions of their points)."""
     from puup.defaults import ENGINE_TOLERANCE
     from puup.model import Model
 
-    start = os.getloadavg()
-    rows = time_engines(model_path, int8_path, repeats=repeats, rounds=rounds)
-    end = os.getloadavg()
-    gflop = 2 * count_macs(Model(model_path, probe=False).info.metadata["network"]) / 1e9
-    print(f"load average (1, 5, 15 min) at the start: {start[0]:.2f} {start[1]:.2f} {start[2]:.2f}; "
-          f"at the end: {end[0]:.2f} {end[1]:.2f} {end[2]:.2f} ({os.cpu_count()} cores)\n")
-    print(f"| engine, batch of {BATCH} | ms / patch | GFLOP/s | % of matmul peak | max abs diff vs onnxruntime fp32 | "
-          f"99.9th pct row diff | rows off by > {ENGINE_TOLERANCE:g} | what it is |")
-    print("|---|---|---|---|---|---|---|---|")
-    for row in rows:
-        rate = gflop / (row["ms_per_patch"] / 1e3)
-        ops = " (int8 ops)" if row.get("int8") else " (bf16 ops)" if row.get("bf16") else ""
-        share = "n/a" if ops or peak is None else f"{100 * rate / peak:.0f}%"  # the peak is float32's
-        print(f"| {row['engine']} | {row['ms_per_patch']:.1f} | {rate:.0f}{ops} | {share} | {row['max_diff']:.2g} | "
-              f"{row['q999_diff']:.2g} | {row['tie_rows']:,} of {row['rows']:,} | {row['note']} |")
-    by_name = {row["engine"]: row for row in rows}
-    if "openvino f32" in by_name:
-        ort, ov = by_name["onnxruntime fp32"]["ms_per_patch"], by_name["openvino f32"]["ms_per_patch"]
-        print(f"\nopenvino f32 / onnxruntime fp32 time ratio, this run: {ov / ort:.2f} "
-              f"(onnxruntime takes {ort / ov:.2f}x openvino's time; the issue's bar is 1.3x at equal outputs)")
-    if "openvino mixed bf16" in by_name:
-        ort, ov = by_name["onnxruntime fp32"]["ms_per_patch"], by_name["openvino f32"]["ms_per_patch"]
-        mixed = by_name["openvino mixed bf16"]["ms_per_patch"]
-        print(f"openvino mixed bf16 speed-up, this run: {ort / mixed:.2f}x onnxruntime fp32, {ov / mixed:.2f}x openvino f32 "
-              "(the issue's bar for a reduced precision: 2x the fp32 path)")
-    print(f"\n{BATCH}-patch batches of {EXAMPLE_SCAN.name}; medians of {rounds} rounds x {repeats} calls, all cores; "
-          f"differences over {ENGINE_COMPARE_PATCHES} patches; GFLOP/s from the fp32 network's multiply-adds in every row.\n")
+    info = Model(model_path, probe=False)
+    gflop_per_point = 2 * count_macs(info.info.metadata["network"]) / 1e9 / info.patch_size
+    for cells in (False, True):
+        start = os.getloadavg()
+        rows = time_engines(model_path, int8_path, repeats=repeats, rounds=rounds, cells=cells)
+        end = os.getloadavg()
+        width, batch = rows[0]["patch_points"], rows[0]["batch"]
+        gflop = gflop_per_point * width
+        print(f"load average (1, 5, 15 min) at the start: {start[0]:.2f} {start[1]:.2f} {start[2]:.2f}; "
+              f"at the end: {end[0]:.2f} {end[1]:.2f} {end[2]:.2f} ({os.cpu_count()} cores)\n")
+        kind = "cell patches" if cells else "ball patches"
+        print(f"| engine, {kind} of {width} points, batch of {batch} | ms / patch | GFLOP/s | % of matmul peak | "
+              f"max abs diff vs onnxruntime fp32 | 99.9th pct row diff | rows off by > {ENGINE_TOLERANCE:g} | what it is |")
+        print("|---|---|---|---|---|---|---|---|")
+        for row in rows:
+            rate = gflop / (row["ms_per_patch"] / 1e3)
+            ops = " (int8 ops)" if row.get("int8") else " (bf16 ops)" if row.get("bf16") else ""
+            share = "n/a" if ops or peak is None else f"{100 * rate / peak:.0f}%"  # the peak is float32's
+            print(f"| {row['engine']} | {row['ms_per_patch']:.1f} | {rate:.0f}{ops} | {share} | {row['max_diff']:.2g} | "
+                  f"{row['q999_diff']:.2g} | {row['tie_rows']:,} of {row['rows']:,} | {row['note']} |")
+        by_name = {row["engine"]: row for row in rows}
+        if "openvino f32" in by_name:
+            ort, ov = by_name["onnxruntime fp32"]["ms_per_patch"], by_name["openvino f32"]["ms_per_patch"]
+            print(f"\nopenvino f32 / onnxruntime fp32 time ratio, this run: {ov / ort:.2f} "
+                  f"(onnxruntime takes {ort / ov:.2f}x openvino's time; the issue's bar is 1.3x at equal outputs)")
+        if "openvino mixed bf16" in by_name:
+            ort, ov = by_name["onnxruntime fp32"]["ms_per_patch"], by_name["openvino f32"]["ms_per_patch"]
+            mixed = by_name["openvino mixed bf16"]["ms_per_patch"]
+            print(f"openvino mixed bf16 speed-up, this run: {ort / mixed:.2f}x onnxruntime fp32, {ov / mixed:.2f}x openvino f32 "
+                  "(the issue's bar for a reduced precision: 2x the fp32 path)")
+        if "onnxruntime int8" in by_name:
+            ort, q = by_name["onnxruntime fp32"]["ms_per_patch"], by_name["onnxruntime int8"]["ms_per_patch"]
+            print(f"onnxruntime int8 speed-up, this run: {ort / q:.2f}x onnxruntime fp32")
+        print(f"\n{batch}-patch batches of {EXAMPLE_SCAN.name}; medians of {rounds} rounds x {repeats} calls, all cores; "
+              f"differences over {rows[0]['rows'] // (width * info.rate)} patches; GFLOP/s from the fp32 network's "
+              "multiply-adds in every row.\n")
 
 
 def _has_mixed_bf16() -> bool:

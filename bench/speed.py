@@ -59,15 +59,21 @@ def count_macs(net: dict) -> int:
     return macs
 
 
-def matmul_peak_gflops(size: int = 2048) -> float:
-    a = np.random.default_rng(0).standard_normal((size, size), dtype=np.float32)
-    a @ a
-    times = []
-    for _ in range(REPEATS):
-        t = time.perf_counter()
+def matmul_peak_gflops(sizes: tuple[int, ...] = (2048, 4096)) -> float:
+    """float32 matmul peak of numpy's BLAS on all cores, GFLOP/s: the fastest of REPEATS
+    calls at each of ``sizes``. A peak is what the cores can reach, so the best call counts,
+    not the median: on these shared machines the median of 2048^2 calls ranged 183-310
+    GFLOP/s between runs, and the same quiet minute gave a best of 223 at 2048^2 and 287 at
+    4096^2."""
+    best = 0.0
+    for size in sizes:
+        a = np.random.default_rng(0).standard_normal((size, size), dtype=np.float32)
         a @ a
-        times.append(time.perf_counter() - t)
-    return 2 * size**3 / statistics.median(times) / 1e9
+        for _ in range(REPEATS):
+            t = time.perf_counter()
+            a @ a
+            best = max(best, 2 * size**3 / (time.perf_counter() - t) / 1e9)
+    return best
 
 
 # Seconds to sleep after a block of runs: onnxruntime's and torch's worker threads spin for a
@@ -339,7 +345,7 @@ def run_upsample(src: Path, extra: list[str], patch_size: int) -> dict:
 
 def reduced_precision_peaks(size: int = 2048) -> dict:
     """GFLOP/s (GOP/s for int8) of a size^2 matmul in bf16 and int8 through torch (oneDNN: AMX and VNNI
-    where the CPU has them), medians like `matmul_peak_gflops`; {} without torch."""
+    where the CPU has them), the fastest of REPEATS calls like `matmul_peak_gflops`; {} without torch."""
     try:
         import torch
     except ImportError:
@@ -360,7 +366,7 @@ def reduced_precision_peaks(size: int = 2048) -> dict:
             t = time.perf_counter()
             run()
             times.append(time.perf_counter() - t)
-        out[name] = 2 * size**3 / statistics.median(times) / 1e9
+        out[name] = 2 * size**3 / min(times) / 1e9
     return out
 
 
@@ -395,13 +401,13 @@ def main() -> None:
     peak = matmul_peak_gflops()
     int8 = int8_model_path(model_path)
     if args.engines_only:
-        print(f"matmul peak (numpy float32 2048^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s\n")
+        print(f"matmul peak (numpy float32, best of 2048^2 and 4096^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s\n")
         print_engine_table(model_path, int8, repeats=args.repeats, rounds=args.rounds, peak=peak)
         return
     net = time_networks(model_path, args.checkpoint, int8)
     gflop = 2 * net["macs"] / 1e9
     ort_rate = gflop / (net["ort_ms_per_patch"] / 1e3)
-    print(f"matmul peak (numpy float32 2048^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s")
+    print(f"matmul peak (numpy float32, best of 2048^2 and 4096^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s")
     for name, rate in reduced_precision_peaks().items():
         print(f"matmul peak ({name}, torch 2048^2, {os.cpu_count()} cores): {rate:.0f} {'GOP' if name == 'int8' else 'GFLOP'}/s")
     print()

@@ -482,10 +482,17 @@ def test_edge_inputs_that_work(tmp_path, offset, n):
     assert (out.min(axis=0) >= points.min(axis=0) - 0.5).all() and (out.max(axis=0) <= points.max(axis=0) + 0.5).all()
 
 
+def _default_signals() -> None:
+    # A suite started in the background by a non-interactive shell inherits SIGINT ignored,
+    # and Python then installs no KeyboardInterrupt handler: give the child the terminal's default.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _puup(args: list[str], **kw) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), **kw.pop("env", {})}
     return subprocess.Popen([sys.executable, "-m", "puup.cli", *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, **kw)  # fmt: skip
+                            stderr=subprocess.PIPE, preexec_fn=_default_signals, **kw)  # fmt: skip
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

@@ -152,34 +152,25 @@ def sweep_session_settings(model_path: Path) -> list[tuple[str, float]]:
     return [(label, statistics.median(times[label]) / sessions[label][2] * 1e3) for label in sessions]
 
 
-def scan_patches(path: Path, size: int, count: int) -> np.ndarray:
-    """The first ``count`` patches `puup upsample` cuts from a point file, normalised and
-    FPS-ordered as the network gets them: ``(count, size, 3) float32``."""
-    from puup.geometry import normalise_patches
-    from puup.io import read_points
-    from puup.tiling import extract_patches, order_patch_fps
-
-    points = read_points(path).points
-    norm = normalise_patches(points[extract_patches(points, size).patches[:count]])
-    return np.stack([p[order_patch_fps(p)] for p in norm.points])
-
-
-def scan_cell_patches(path: Path) -> np.ndarray:
-    """Every cell patch `puup upsample` cuts from a point file (the cell tiling of passes of
-    defaults.CELL_MIN_POINTS points or more), normalised and ordered as the network gets them:
-    ``(cells, defaults.CELL_PATCH_POINTS, 3) float32``."""
+def scan_patches(path: Path, model, count: int | None = None, *, cells: bool = False) -> np.ndarray:
+    """The patches `puup upsample` cuts from a point file, normalised and ordered as
+    `model`'s network gets them: the first ``count`` ball patches of its width, or (cells)
+    every cell patch of the cell tiling that passes of defaults.CELL_MIN_POINTS points or
+    more run (defaults.CELL_PATCH_POINTS points, only the FPS prefix ordered):
+    ``(patches, width, 3) float32``."""
     from puup import defaults
     from puup.geometry import normalise_patches
     from puup.io import read_points
-    from puup.model import Model
     from puup.pipeline import fps_prefix
-    from puup.tiling import extract_cells, order_patch_fps
+    from puup.tiling import extract_cells, extract_patches, order_patch_fps
 
     points = read_points(path).points
-    tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
-    net = Model(probe=False)
-    norm = normalise_patches(points[tiles.patches], net.patch_size)
-    prefix = fps_prefix(net, defaults.CELL_PATCH_POINTS)
+    if cells:
+        rows = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS).patches
+        scale_rows, prefix = model.patch_size, fps_prefix(model, defaults.CELL_PATCH_POINTS)
+    else:
+        rows, scale_rows, prefix = extract_patches(points, model.patch_size).patches[:count], None, None
+    norm = normalise_patches(points[rows], scale_rows)
     return np.stack([p[order_patch_fps(p, prefix)] for p in norm.points])
 
 
@@ -204,22 +195,17 @@ def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, r
     same batch of BATCH patches of the example scan (the engines take turns each round), and
     the largest |output - onnxruntime fp32| over ENGINE_COMPARE_PATCHES of its patches (and the
     99.9th percentile of the rows' largest), with the count of output rows off by more than
-    defaults.ENGINE_TOLERANCE. cells: the scan's cell patches instead (`scan_cell_patches`,
-    defaults.CELL_PATCH_POINTS points each), in batches of the pipeline's size for them
-    (defaults.BATCH_POINTS points), every one compared."""
+    defaults.ENGINE_TOLERANCE. cells: the scan's cell patches instead (`scan_patches`), in
+    the batches the pipeline makes of BATCH ball patches' points (`cell_batch_size`), every
+    one compared."""
     from puup.defaults import ENGINE_TOLERANCE
     from puup.errors import InputError
     from puup.model import Model
-
-    from puup import defaults
+    from puup.pipeline import cell_batch_size
 
     ref = Model(model_path)
-    if cells:
-        x = scan_cell_patches(EXAMPLE_SCAN)
-        batch_size = max(1, defaults.BATCH_POINTS // x.shape[1])
-    else:
-        x = scan_patches(EXAMPLE_SCAN, ref.patch_size, ENGINE_COMPARE_PATCHES)
-        batch_size = BATCH
+    x = scan_patches(EXAMPLE_SCAN, ref, None if cells else ENGINE_COMPARE_PATCHES, cells=cells)
+    batch_size = cell_batch_size(BATCH, ref) if cells else BATCH
     rows = [{"engine": "onnxruntime fp32", "run": ref.run, "note": "reference (the default)"}]
     if int8_path.is_file():
         rows.append({"engine": "onnxruntime int8", "run": Model(int8_path).run, "note": "--precision int8", "int8": True})

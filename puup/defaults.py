@@ -22,9 +22,6 @@ CELL_MIN_POINTS = 8192
 CELL_HALO_NEIGHBOURS = 24
 # Member points whose neighbour lists are built at once (~60 MB of lists at 24 neighbours).
 CELL_BLOCK_POINTS = 65_536
-# Points per network call with wide patches (BATCH_SIZE patches of 256: per point, a batch
-# of 2,048 points ran as fast as 8 patches of 256, and 8,192 points 1.3x slower).
-BATCH_POINTS = 2048
 # Fewest finite points `puup upsample` accepts: below this a patch has no surface to
 # learn from and unit-sphere normalisation is ill-defined.
 MIN_POINTS = 16

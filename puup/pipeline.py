@@ -175,6 +175,13 @@ def fps_prefix(model: Model, patch_points: int) -> int:
     return patch_points // min(divisors) if divisors else patch_points
 
 
+def cell_batch_size(batch_size: int, model: Model) -> int:
+    """Cell patches per network call: as many points as ``batch_size`` patches of the
+    model's width (per point, two 1,024-point patches ran as fast as eight of 256, and
+    8,192 points in one call 1.3x slower)."""
+    return max(1, batch_size * model.patch_size // defaults.CELL_PATCH_POINTS)
+
+
 def check_tiling(tiling: str, model: Model) -> bool:
     """Whether `model` can run cell patches; InputError for an unknown `tiling`, or for
     "cells" with a model that cannot (whatever the cloud's size)."""
@@ -229,7 +236,7 @@ def upsample_pass(
     if tiling == "cells":
         tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
         owned, scale_rows = tiles.owned, model.patch_size
-        batch_size = max(1, batch_size * model.patch_size // defaults.CELL_PATCH_POINTS)  # same points per call
+        batch_size = cell_batch_size(batch_size, model)
         prefix = fps_prefix(model, defaults.CELL_PATCH_POINTS)
     else:
         tiles = extract_patches(points, model.patch_size, start=start)

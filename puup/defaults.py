@@ -41,6 +41,11 @@ REFINE_MAX_RESIDUAL = 0.2
 # New points projected per chunk (one chunk per core at a time): ~40 MB of working arrays each; 65,536 cost
 # 100-200 MB more peak RSS on the scans and was no faster.
 REFINE_CHUNK = 16384
+# Fewest points (queries of one refinement step) from which the step runs compiled (puup.kernels, numba) rather
+# than in numpy. Loading numba and the cached kernels costs a process ~0.6 s once; the kernels save ~2.7 us per
+# candidate of the whole refinement (9.65 -> 6.96 s for 1M candidates from 250,000 points, 2 cores), so they pay
+# from ~220,000 candidates: a 2,048-point file (8,192 candidates) never loads numba.
+KERNEL_MIN_POINTS = 200_000
 # Noise estimate of the input (refine.estimate_noise): neighbours of the quadric each sampled point is compared
 # with (the refinement's own 10), and how many points are sampled (seeded; all of a smaller cloud).
 NOISE_NEIGHBOURS = 10

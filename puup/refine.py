@@ -13,8 +13,10 @@ refines them in this order (``refine=True``, the default):
 4. `clamp_to_inputs`: no new point may reach past the input's tips, open edges and rims.
 
 Each fast function has a slow, obviously-correct ``*_naive`` reference beside it (tested
-one against the other). Points are float64; chunks of queries run on threads and the
-results depend on neither the chunk size nor the thread count. Defaults and tolerances
+one against the other). From ``defaults.KERNEL_MIN_POINTS`` points a step runs its per-point
+loops compiled (`puup.kernels`, equal to the numpy form here to 1e-12). Points are float64;
+chunks of queries run on threads and the results depend on neither the chunk size nor the
+thread count. Defaults and tolerances
 are in `puup.defaults` (REFINE_*, SPREAD_*, CLAMP_NEIGHBOURS).
 """
 
@@ -98,6 +100,27 @@ def _quadric_projection(q: np.ndarray, nb: np.ndarray, d: np.ndarray, max_move: 
     return q + move[:, None] * vecs[:, :, 0]
 
 
+def _project_rows(q: np.ndarray, points: np.ndarray, idx: np.ndarray, d: np.ndarray, compiled: bool, *,
+                  max_move: float = 0.0, max_residual: float = 0.0, move_limit: float | None = None,
+                  residual_limit: float | None = None) -> np.ndarray:
+    """The quadric projection of queries q (M, 3) onto their neighbours ``points[idx]`` (idx, d: (M, k)):
+    `kernels.project_onto_quadrics` when ``compiled``, else `_quadric_projection` (the same arithmetic
+    in numpy, equal to 1e-14). Callers set ``compiled`` once per call from its total size
+    (`_use_kernels`), so a result never depends on the chunking."""
+    if compiled:
+        from puup import kernels
+
+        return kernels.project_onto_quadrics(q, points, idx, d, max_move=max_move, max_residual=max_residual,
+                                             move_limit=move_limit, residual_limit=residual_limit)
+    return _quadric_projection(q, points[idx], d, max_move, max_residual, move_limit=move_limit, residual_limit=residual_limit)
+
+
+def _use_kernels(n: int) -> bool:
+    """Whether a refinement step over ``n`` points runs the compiled kernels (`puup.kernels`): from
+    defaults.KERNEL_MIN_POINTS, where their speed pays for loading numba into the process."""
+    return n >= defaults.KERNEL_MIN_POINTS
+
+
 def _run_in_chunks(work, n: int, chunk: int, workers: int) -> None:
     """Call ``work(lo)`` for lo = 0, chunk, 2 chunk, ... < n on ``workers`` threads (-1: one
     per core). numpy and the k-d tree release the GIL; chunks must write disjoint rows, so
@@ -152,11 +175,12 @@ def project_to_surface(
 
     tree = cKDTree(points)
     out = np.empty(queries.shape, np.float64)
+    compiled = _use_kernels(len(queries))
 
     def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
         d, i = tree.query(q, k=int(k), workers=1)
-        out[lo : lo + chunk] = _quadric_projection(q, points[i], d, max_move, max_residual)
+        out[lo : lo + chunk] = _project_rows(q, points, i, d, compiled, max_move=max_move, max_residual=max_residual)
 
     _run_in_chunks(project_chunk, len(queries), chunk, workers)
     return out
@@ -251,6 +275,9 @@ def spread_points(
     out = np.array(queries, np.float64)
     if iters == 0:
         return out
+    compiled = _use_kernels(len(out))
+    if compiled:
+        from puup import kernels
     target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k, workers=workers)
     idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
@@ -261,6 +288,9 @@ def spread_points(
             q = out[lo : lo + chunk]
             if tree is not None:
                 idx[lo : lo + chunk] = tree.query(q, k=k + 1, workers=1)[1][:, 1:]
+            if compiled:
+                new[lo : lo + chunk] = kernels.spread_step(out, lo, idx[lo : lo + chunk], target[lo : lo + chunk], step)
+                return
             neighbours = out[idx[lo : lo + chunk]]
             d = np.sqrt(((q[:, None, :] - neighbours) ** 2).sum(axis=2))
             new[lo : lo + chunk] = _spring_step(q, neighbours, target[lo : lo + chunk], d, step)
@@ -316,12 +346,18 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     from scipy.spatial import cKDTree
 
     tree = cKDTree(points)
-    around = tree.query(points, k=k + 1, workers=workers)[1][:, 1:]
+    around = np.ascontiguousarray(tree.query(points, k=k + 1, workers=workers)[1][:, 1:])
     out = np.empty(queries.shape, np.float64)
+    compiled = _use_kernels(len(queries))
+    if compiled:
+        from puup import kernels
 
     def clamp_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
         nearest = tree.query(q, k=1, workers=1)[1]
+        if compiled:
+            out[lo : lo + chunk] = kernels.clamp_offsets(q, points, nearest, around)
+            return
         base = points[nearest]
         offset = q - base
         dist = np.linalg.norm(offset, axis=1)
@@ -383,7 +419,8 @@ def _fit_offsets(queries: np.ndarray, points: np.ndarray, tree, k: int) -> tuple
     """For queries that are rows of points: distance (M,) of each to the quadric fitted to its
     k nearest other points, and its nearest-neighbour distance (M,)."""
     d, i = tree.query(queries, k=k + 1, workers=1)
-    fitted = _quadric_projection(queries, points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=np.inf, residual_limit=np.inf)
+    fitted = _project_rows(queries, points, i[:, 1:], d[:, 1:], _use_kernels(len(queries)), move_limit=np.inf,
+                           residual_limit=np.inf)
     return np.linalg.norm(fitted - queries, axis=1), d[:, 1]
 
 
@@ -406,8 +443,8 @@ def _move_coherence(points: np.ndarray, rows: np.ndarray, tree, k: int, neighbou
     near = tree.query(points[rows], k=neighbours + 1, workers=1)[1][:, 1:]  # (S, neighbours)
     needed, where = np.unique(np.concatenate([rows, near.ravel()]), return_inverse=True)
     d, i = tree.query(points[needed], k=k + 1, workers=1)
-    moved = _quadric_projection(points[needed], points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=np.inf,
-                                residual_limit=np.inf) - points[needed]
+    moved = _project_rows(points[needed], points, i[:, 1:], d[:, 1:], _use_kernels(len(needed)), move_limit=np.inf,
+                          residual_limit=np.inf) - points[needed]
     length = np.linalg.norm(moved, axis=1, keepdims=True)
     unit = np.divide(moved, length, out=np.zeros_like(moved), where=length > 0)
     own, others = unit[where[: len(rows)]], unit[where[len(rows):]].reshape(len(rows), neighbours, 3)
@@ -535,12 +572,13 @@ def denoise_points(
 
     tree = cKDTree(points)
     out = np.empty(points.shape, np.float64)
+    compiled = _use_kernels(len(points))
 
     def denoise_chunk(lo: int) -> None:
         q = points[lo : lo + chunk]
         d, i = tree.query(q, k=int(k) + 1, workers=1)
-        out[lo : lo + chunk] = _quadric_projection(q, points[i[:, 1:]], d[:, 1:], 0.0, 0.0, move_limit=move_sigmas * sigma,
-                                                   residual_limit=residual_sigmas * sigma)
+        out[lo : lo + chunk] = _project_rows(q, points, i[:, 1:], d[:, 1:], compiled, move_limit=move_sigmas * sigma,
+                                             residual_limit=residual_sigmas * sigma)
 
     _run_in_chunks(denoise_chunk, len(points), chunk, workers)
     return out

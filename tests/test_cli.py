@@ -186,6 +186,18 @@ def test_runtime_never_imports_torch():
     assert out.stdout.strip() == "False"
 
 
+def test_a_small_file_never_loads_numba(cloud, tmp_path):
+    import subprocess
+    import sys
+
+    # numba costs a process ~0.6 s to load: only refinement steps of defaults.KERNEL_MIN_POINTS need it
+    code = ("import sys; from puup.cli import app; from typer.testing import CliRunner; "
+            f"r = CliRunner().invoke(app, ['upsample', {str(cloud)!r}, '-o', {str(tmp_path / 'o.ply')!r}, '-q']); "
+            "print(r.exit_code, 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["0", "False"]
+
+
 def test_output_identical_across_thread_counts(cloud, tmp_path):
     outs = []
     for threads in ("1", "2"):

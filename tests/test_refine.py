@@ -14,14 +14,14 @@ def _sphere(n: int, seed: int) -> np.ndarray:
     return p / np.linalg.norm(p, axis=1, keepdims=True)
 
 
-def test_project_to_surface_matches_naive_reference():
+def test_project_to_surface_matches_naive_reference(refine_form):
     points, queries = _sphere(2000, 0), _sphere(300, 1) * np.random.default_rng(2).uniform(0.98, 1.02, (300, 1))
     fast = R.project_to_surface(queries, points)
     naive = R.project_to_surface_naive(queries, points)
     np.testing.assert_allclose(fast, naive, atol=1e-7)
 
 
-def test_project_to_surface_lands_on_a_plane_exactly():
+def test_project_to_surface_lands_on_a_plane_exactly(refine_form):
     rng = np.random.default_rng(0)
     points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
     queries = np.column_stack([rng.uniform(-0.5, 0.5, (50, 2)), rng.uniform(-0.01, 0.01, 50)])
@@ -38,7 +38,7 @@ def test_project_to_surface_pulls_noisy_points_onto_a_sphere():
     assert before > 5e-3 and after < 1e-4  # measured 9.8e-3 -> 3.6e-6
 
 
-def test_project_to_surface_clamps_the_move():
+def test_project_to_surface_clamps_the_move(refine_form):
     rng = np.random.default_rng(0)
     points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.zeros(500)])
     queries = np.array([[0.0, 0.0, 0.5]])
@@ -80,7 +80,7 @@ def _grid_plane(n_side: int) -> np.ndarray:
     return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
 
 
-def test_spread_points_matches_naive_reference():
+def test_spread_points_matches_naive_reference(refine_form):
     rng = np.random.default_rng(0)
     points = _sphere(300, 0)
     queries = np.repeat(points, 4, axis=0) + rng.normal(scale=0.02, size=(1200, 3))
@@ -93,7 +93,7 @@ def test_spread_points_matches_naive_reference():
     assert np.abs(fast - queries).max() > 1e-3  # it did move points
 
 
-def test_spread_points_hand_case_pushes_a_close_pair_apart():
+def test_spread_points_hand_case_pushes_a_close_pair_apart(refine_form):
     # Grid spacing 1, density_k 4: r_4 = 1 at interior points, density 4 / pi; rate 1 and
     # spacing 1 give target sqrt(pi / 4) = 0.886. Two new points 0.2 apart, far from the
     # others, each move by step * 0.5 * (0.886 - 0.2) away from the other.
@@ -136,7 +136,7 @@ def test_spread_points_rejects(kwargs, match):
         R.spread_points(_sphere(40, 1), _sphere(100, 0), **kwargs)
 
 
-def test_clamp_to_inputs_pulls_back_points_past_an_edge_and_keeps_inner_ones():
+def test_clamp_to_inputs_pulls_back_points_past_an_edge_and_keeps_inner_ones(refine_form):
     points = _grid_plane(5)  # x, y in 0..4
     queries = np.array([
         [2.3, 2.4, 0.0],   # inside: unchanged
@@ -152,7 +152,7 @@ def test_clamp_to_inputs_pulls_back_points_past_an_edge_and_keeps_inner_ones():
     assert_close(out, R.clamp_to_inputs_naive(queries, points), atol=1e-12)
 
 
-def test_clamp_to_inputs_matches_naive_reference_on_a_sphere_cap():
+def test_clamp_to_inputs_matches_naive_reference_on_a_sphere_cap(refine_form):
     rng = np.random.default_rng(3)
     cap = _sphere(3000, 0)
     cap = cap[cap[:, 2] > 0.3]  # an open surface with a rim
@@ -169,7 +169,7 @@ def test_clamp_to_inputs_rejects_bad_k():
         R.clamp_to_inputs(_sphere(5, 1), _sphere(10, 0), k=10)
 
 
-def test_project_to_surface_leaves_points_between_two_sheets_alone():
+def test_project_to_surface_leaves_points_between_two_sheets_alone(refine_form):
     # 10 neighbours on a unit ring, alternately on z = 0 and z = 0.6 (the two sides of a thin
     # part): no quadric over (x, y) follows a 5-fold zig-zag, the fit's weighted RMS residual
     # is between 0.25 and 0.28 (in units of d_10), over 0.2, and the query must stay where it is
@@ -197,6 +197,54 @@ def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
     _, vecs = np.linalg.eigh(cov[:500])
     assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
     assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line
+
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def refine_form(request, monkeypatch):
+    """Run a refinement test through both forms: numpy, and the compiled kernels."""
+    from puup import defaults
+
+    monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", 10**9 if request.param == "numpy" else 0)
+    return request.param
+
+
+def test_the_compiled_and_numpy_refinements_agree(monkeypatch):
+    from puup import defaults
+
+    rng = np.random.default_rng(3)
+    points = _sphere(3000, 0) * [1.0, 0.6, 0.3]
+    queries = points[rng.integers(0, 3000, 9000)] + rng.normal(0, 0.01, (9000, 3))
+    noisy = points + rng.normal(0, 0.01, points.shape)
+    results = {}
+    for form, limit in [("numpy", 10**9), ("compiled", 0)]:
+        monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", limit)
+        projected = R.project_to_surface(queries, points)
+        spread = R.spread_points(projected, points, rate=3)
+        results[form] = [projected, spread, R.clamp_to_inputs(R.project_to_surface(spread, points), points),
+                         R.denoise_points(noisy, k=20, sigma=0.01)]
+    for fast, slow in zip(results["compiled"], results["numpy"]):
+        assert_close(fast, slow, atol=1e-12)
+    assert np.abs(results["compiled"][2] - queries).max() > 1e-3  # the refinement moved them
+
+
+def test_kernels_are_used_only_from_their_threshold(monkeypatch):
+    import sys
+
+    from puup import defaults
+
+    calls = []
+    monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", 300)
+    import puup.kernels as K
+
+    real = K.project_onto_quadrics
+    monkeypatch.setattr(K, "project_onto_quadrics", lambda *a, **k: calls.append(len(a[0])) or real(*a, **k))
+    points = _sphere(1000, 0)
+    R.project_to_surface(_sphere(299, 1) * 1.01, points)
+    assert calls == []
+    R.project_to_surface(_sphere(300, 1) * 1.01, points, chunk=100)
+    assert calls == [100, 100, 100]  # every chunk of a large enough call, however small the chunk
+    assert "puup.kernels" in sys.modules
 
 
 # ----------------------------------------------------------------------------- noise
@@ -259,7 +307,7 @@ def test_estimate_noise_samples_large_clouds_with_its_seed():
         estimate_noise(pts, sample=0)
 
 
-def test_denoise_points_brings_a_noisy_sphere_closer_and_bounds_each_move():
+def test_denoise_points_brings_a_noisy_sphere_closer_and_bounds_each_move(refine_form):
     from puup.refine import denoise_points, estimate_noise
 
     pts = noisy_sphere(2000, 0.02)

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+from conftest import assert_close
+from puup import kernels, refine as R
+
+
+def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(500, 10, 3)) * rng.uniform(0.01, 1, (500, 1, 3))
+    cov = np.matmul(x.transpose(0, 2, 1), x)
+    line = np.outer(np.linspace(-1, 1, 10), [1.0, 2.0, 2.0])[None]  # collinear: repeated zero eigenvalue
+    cov = np.concatenate([cov, np.matmul(line.transpose(0, 2, 1), line), np.zeros((1, 3, 3))])
+    frames = kernels.normal_frames(cov)
+    assert_close(np.matmul(frames.transpose(0, 2, 1), frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
+    _, vecs = np.linalg.eigh(cov[:500])
+    assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
+    assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line
+
+
+def test_normal_frames_of_a_diagonal_matrix_by_hand():
+    frames = kernels.normal_frames(np.diag([3.0, 1.0, 2.0])[None])
+    assert_close(np.abs(frames[0, :, 0]), np.array([0.0, 1.0, 0.0]), atol=1e-12)  # smallest eigenvalue: y
+
+
+def _neighbours(queries, points, k):
+    d = np.linalg.norm(queries[:, None] - points[None], axis=2)
+    idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+    return idx, np.take_along_axis(d, idx, axis=1)
+
+
+# k = 6 interpolates six points exactly: there the ridge moves ill-conditioned fits by up to 3e-4
+@pytest.mark.parametrize("k", [8, 10, 24])
+def test_project_onto_quadrics_matches_the_naive_projection(k):
+    rng = np.random.default_rng(k)
+    p = rng.normal(size=(800, 3))
+    points = p / np.linalg.norm(p, axis=1, keepdims=True) * [1.0, 0.7, 0.4]  # an ellipsoid: curved both ways
+    queries = points[:200] + rng.normal(0, 0.01, (200, 3))
+    idx, dist = _neighbours(queries, points, k)
+    fast = kernels.project_onto_quadrics(queries, points, idx, dist, max_move=1.0, max_residual=0.2)
+    naive = R.project_to_surface_naive(queries, points, k=k, max_move=1.0, max_residual=0.2)
+    assert_close(fast, naive, atol=1e-7)  # the ridge on the fast fit: 1.5e-9 measured
+    assert np.abs(fast - queries).max() > 1e-3  # they moved
+
+
+def test_project_onto_quadrics_lands_on_a_plane_and_clamps_absolute_moves():
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-1, 1, (400, 2)), np.zeros(400)])
+    queries = np.array([[0.1, -0.2, 0.03], [0.0, 0.3, -0.5]])
+    idx, dist = _neighbours(queries, points, 10)
+    out = kernels.project_onto_quadrics(queries, points, idx, dist, max_move=np.inf, max_residual=1.0)
+    assert_close(out, queries * [1, 1, 0], atol=1e-12)
+    capped = kernels.project_onto_quadrics(queries, points, idx, dist, move_limit=0.1, residual_limit=1.0)
+    assert_close(capped[:, 2], np.array([0.0, -0.4]), atol=1e-12)  # 0.03 reaches the plane; -0.5 moves 0.1
+    # a residual limit of 0 rejects every fit that is not exact to rounding: nothing moves off a curved sheet
+    curved = points.copy()
+    curved[:, 2] = curved[:, 0] ** 3
+    idx, dist = _neighbours(queries, curved, 10)
+    assert np.array_equal(kernels.project_onto_quadrics(queries, curved, idx, dist, move_limit=1.0, residual_limit=0.0),
+                          queries)
+
+
+def test_project_onto_quadrics_of_no_queries():
+    out = kernels.project_onto_quadrics(np.zeros((0, 3)), np.zeros((10, 3)), np.zeros((0, 6), np.int64), np.zeros((0, 6)))
+    assert out.shape == (0, 3)
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "match"),
+    [
+        (((4, 3), (4, 5), (4, 5)), {}, r"queries \(M, 3\), idx and dist \(M, k >= 6\) expected, got \(4, 3\), \(4, 5\), \(4, 5\)"),
+        (((4, 2), (4, 6), (4, 6)), {}, r"got \(4, 2\), \(4, 6\), \(4, 6\)"),
+        (((4, 3), (4, 6), (3, 6)), {}, r"got \(4, 3\), \(4, 6\), \(3, 6\)"),
+        (((4, 3), (4, 6), (4, 6)), {"move_limit": 1.0}, "give both move_limit and residual_limit, or neither"),
+    ],
+)
+def test_project_onto_quadrics_rejects(args, kwargs, match):
+    q, i, d = args
+    with pytest.raises(ValueError, match=match):
+        kernels.project_onto_quadrics(np.zeros(q), np.zeros((10, 3)), np.zeros(i, np.int64), np.ones(d), **kwargs)
+
+
+def test_normal_frames_rejects_bad_shapes():
+    with pytest.raises(ValueError, match=r"cov must have shape \(M, 3, 3\), got \(2, 3\)"):
+        kernels.normal_frames(np.zeros((2, 3)))

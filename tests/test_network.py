@@ -17,6 +17,25 @@ def test_fast_recipe_has_the_same_weights_as_the_paper():
     assert count_parameters(PUNet(FAST.network)) == count_parameters(PUNet(PAPER.network))
 
 
+def test_set_abstraction_runs_its_first_layer_per_point_as_the_grouped_form_does(monkeypatch):
+    from training.network import SetAbstraction
+
+    torch.manual_seed(0)
+    model = PUNet(FAST.network).eval()
+    x = torch.randn(2, 256, 3)
+    x = x / x.norm(dim=2).max()
+    with torch.no_grad():
+        level_xyz, features = x, None
+        for level in model.levels:  # every level, the first one without features
+            got, want = level(level_xyz, features), level.forward_grouped(level_xyz, features)
+            assert torch.equal(got[0], want[0])
+            torch.testing.assert_close(got[1], want[1], rtol=0, atol=1e-5 * float(want[1].abs().max()))
+            level_xyz, features = want
+        fast = model(x)
+        monkeypatch.setattr(SetAbstraction, "forward", SetAbstraction.forward_grouped)
+        torch.testing.assert_close(fast, model(x), rtol=0, atol=1e-5)  # measured 1.2e-7 on the bundled weights
+
+
 @pytest.mark.parametrize("rate", [2, 4])
 def test_output_shape(rate):
     cfg = NetworkConfig(**{**tiny_network_config().to_dict(), "rate": rate})

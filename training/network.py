@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from training.config import NetworkConfig
-from training.ops import ball_query, group_points, three_interpolate
+from training.ops import ball_query, gather_points, group_points, three_interpolate
 
 # Smallest patch extent the xyz channel is divided by (a patch of coincident points).
 MIN_EXTENT = 1e-6
@@ -52,6 +52,11 @@ def _pointwise(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return layer(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], -1)
 
 
+def _linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``x @ weight.T + bias`` over the last axis of ``x (..., C)``, on 2-D rows like `_pointwise`."""
+    return torch.nn.functional.linear(x.reshape(-1, x.shape[-1]), weight, bias).reshape(*x.shape[:-1], -1)
+
+
 class SetAbstraction(nn.Module):
     """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool.
 
@@ -68,7 +73,35 @@ class SetAbstraction(nn.Module):
         self.mlp = _mlp([in_channels + 3, *widths])
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """xyz: (B, N, 3), features: (B, N, C) or None -> (B, S, 3) centroids, (B, S, C') features."""
+        """xyz: (B, N, 3), features: (B, N, C) or None -> (B, S, 3) centroids, (B, S, C') features.
+
+        The MLP's first layer on a grouped row ``[x_j - c, f_j]`` is ``W_f f_j + b + W_xyz (x_j - c)``.
+        Its feature part runs once per point (N rows) and the groups gather it, instead of
+        running on all S x nsample grouped rows (`forward_grouped`, the textbook form: the same
+        function, equal to 2e-7 in float32); at the paper's sizes that is 18 % fewer
+        multiply-adds, and onnxruntime runs a patch 1.16x faster (256 and 1,024 points). The
+        xyz part stays on the relative offsets, added in the same Gemm: computed on absolute
+        xyz (the whole layer per point, minus ``W_xyz c`` per centroid; 1.21x) the bf16 copy
+        rounds two large terms whose difference is the offset, and its errors tripled (mean
+        0.0005-0.0011 against 0.00016, patch radius 1). The first level has no features: grouped.
+        """
+        if features is None:
+            return self.forward_grouped(xyz, features)
+        centroids = xyz[:, : xyz.shape[1] // self.divisor]
+        idx = ball_query(xyz, centroids, self.radius, self.nsample)
+        first = self.mlp[0]
+        # (B, N, W): W_f f_j + b, through the whole weight (zeros in the xyz columns): a slice of it would be
+        # folded into a new constant by the exporter, and the file would lose `levels.N.mlp.0.weight`
+        # (read back by `python -m export --from-onnx` and `puup train --init`)
+        per_point = _linear_rows(torch.cat([torch.zeros_like(xyz), features], dim=-1), first.weight, first.bias)
+        offsets = gather_points(xyz, idx) - centroids.unsqueeze(2)  # (B, S, K, 3)
+        gathered = gather_points(per_point, idx)  # (B, S, K, W)
+        # one Gemm with the gathered rows as its C operand, so onnxruntime fuses the add and the ReLU into it
+        grouped = torch.addmm(gathered.reshape(-1, gathered.shape[-1]), offsets.reshape(-1, 3), first.weight[:, :3].transpose(0, 1))
+        return centroids, _pointwise(self.mlp[1:], grouped.reshape(gathered.shape)).amax(dim=2)
+
+    def forward_grouped(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reference for `forward`: group ``[x_j - c, f_j]`` first, then the whole MLP on every row."""
         centroids = xyz[:, : xyz.shape[1] // self.divisor]
         idx = ball_query(xyz, centroids, self.radius, self.nsample)
         grouped = group_points(xyz, features, centroids, idx)

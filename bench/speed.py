@@ -158,20 +158,12 @@ def scan_patches(path: Path, model, count: int | None = None, *, cells: bool = F
     every cell patch of the cell tiling that passes of defaults.CELL_MIN_POINTS points or
     more run (defaults.CELL_PATCH_POINTS points, only the FPS prefix ordered):
     ``(patches, width, 3) float32``."""
-    from puup import defaults
-    from puup.geometry import normalise_patches
     from puup.io import read_points
-    from puup.pipeline import fps_prefix
-    from puup.tiling import extract_cells, extract_patches, order_patch_fps
+    from puup.pipeline import prepare_patches, tile_pass
 
     points = read_points(path).points
-    if cells:
-        rows = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS).patches
-        scale_rows, prefix = model.patch_size, fps_prefix(model, defaults.CELL_PATCH_POINTS)
-    else:
-        rows, scale_rows, prefix = extract_patches(points, model.patch_size).patches[:count], None, None
-    norm = normalise_patches(points[rows], scale_rows)
-    return np.stack([p[order_patch_fps(p, prefix)] for p in norm.points])
+    tiles = tile_pass(points, model, tiling="cells" if cells else "balls")
+    return prepare_patches(points, tiles.tiles.patches if cells else tiles.tiles.patches[:count], tiles).points
 
 
 def _openvino_runner(path: Path, precision: str):

@@ -6,7 +6,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
 from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, is_noisy,
                          noisy_denoise_neighbours, project_to_surface, spread_points)
-from puup.tiling import assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
+from puup.tiling import CellTiling, Tiling, assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
 RATE_TOLERANCE = 1e-9
@@ -205,6 +205,53 @@ def choose_tiling(tiling: str, n: int, model: Model) -> str:
     return tiling
 
 
+class PassTiles(NamedTuple):
+    """How one pass cuts its points (`tile_pass`): ``tiles`` (`tiling.Tiling` or `CellTiling`: rows of each
+    patch, coverage), ``owned`` (per patch, a bool mask of the rows whose outputs it keeps),
+    ``tiling`` ("balls" or "cells"), and how `prepare_patches` reads each patch: its centre
+    and scale from the first ``scale_rows`` rows (None: all of them), and only the first
+    ``prefix`` rows in FPS order (None: all)."""
+
+    tiles: Tiling | CellTiling
+    owned: list[np.ndarray]
+    tiling: str
+    scale_rows: int | None
+    prefix: int | None
+
+
+def tile_pass(points: np.ndarray, model: Model, *, tiling: str = "auto", start: int = 0) -> PassTiles:
+    """Cut points (N, 3) float64 into the patches one pass runs (`choose_tiling`): cells of
+    defaults.CELL_POINTS in patches of defaults.CELL_PATCH_POINTS, each read at the scale of
+    its model.patch_size rows nearest the seed; or balls of the model's width from FPS
+    seeds starting at row ``start``, each point owned by one of them."""
+    tiling = choose_tiling(tiling, len(points), model)
+    if tiling == "cells":
+        tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
+        return PassTiles(tiles, tiles.owned, tiling, model.patch_size, fps_prefix(model, defaults.CELL_PATCH_POINTS))
+    tiles = extract_patches(points, model.patch_size, start=start)
+    return PassTiles(tiles, assign_owners(tiles, len(points)), tiling, None, None)
+
+
+class NetworkBatch(NamedTuple):
+    """Patches as the network gets them (`prepare_patches`): ``points`` (B, P, 3) float32,
+    normalised and FPS-ordered; ``orders`` (B,) of (P,) int64, row i of patch b is row
+    ``orders[b][i]`` of its tile; ``centres`` (B, 3) and ``scales`` (B,) float64 to undo the
+    normalisation (`geometry.denormalise_patches`)."""
+
+    points: np.ndarray
+    orders: list[np.ndarray]
+    centres: np.ndarray
+    scales: np.ndarray
+
+
+def prepare_patches(points: np.ndarray, rows: np.ndarray, tiles: PassTiles) -> NetworkBatch:
+    """Normalise and order the patches ``rows`` (B, P) int64 (rows of `tile_pass`'s
+    ``tiles.patches``) of points (N, 3) float64 for the network."""
+    norm = normalise_patches(points[rows], tiles.scale_rows)
+    orders = [order_patch_fps(p, tiles.prefix) for p in norm.points]
+    return NetworkBatch(np.stack([p[o] for p, o in zip(norm.points, orders)]), orders, norm.centres, norm.scales)
+
+
 def upsample_pass(
     points: np.ndarray,
     model: Model,
@@ -232,28 +279,20 @@ def upsample_pass(
     after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
-    tiling = choose_tiling(tiling, len(points), model)
+    plan = tile_pass(points, model, tiling=tiling, start=start)
+    tiles, owned, tiling = plan.tiles, plan.owned, plan.tiling
     if tiling == "cells":
-        tiles = extract_cells(points, defaults.CELL_PATCH_POINTS, defaults.CELL_POINTS)
-        owned, scale_rows = tiles.owned, model.patch_size
         batch_size = cell_batch_size(batch_size, model)
-        prefix = fps_prefix(model, defaults.CELL_PATCH_POINTS)
-    else:
-        tiles = extract_patches(points, model.patch_size, start=start)
-        owned, scale_rows, prefix = assign_owners(tiles, len(points)), None, None
     t_tiled = time.perf_counter()
     total = len(tiles.patches)
     r = model.rate
     candidates = np.empty((r * len(points), 3), np.float64)
     filled = 0
     for lo in range(0, total, batch_size):
-        rows = tiles.patches[lo : lo + batch_size]
-        norm = normalise_patches(points[rows], scale_rows)
-        orders = [order_patch_fps(p, prefix) for p in norm.points]
-        ordered = np.stack([p[o] for p, o in zip(norm.points, orders)])
-        out = denormalise_patches(model.run(ordered), norm.centres, norm.scales)  # (b, r * P, 3)
+        batch = prepare_patches(points, tiles.patches[lo : lo + batch_size], plan)
+        out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
         # output row j * P + i comes from ordered input i; keep the rows of owned points
-        keep = np.stack([np.tile(owned[lo + k][o], r) for k, o in enumerate(orders)])
+        keep = np.stack([np.tile(owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
         kept = out[keep]
         candidates[filled : filled + len(kept)] = kept
         filled += len(kept)

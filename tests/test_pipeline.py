@@ -370,3 +370,28 @@ def test_cell_tiling_upsamples_to_exact_counts_deterministically(tiny_model):
     balls = upsample_points(p, net, rate=4, tiling="balls")
     ra, rb = np.linalg.norm(a.points, axis=1), np.linalg.norm(balls.points, axis=1)
     assert abs(np.median(ra) - np.median(rb)) < 0.02
+
+
+@pytest.mark.parametrize(("n", "tiling", "width"), [(3000, "balls", 256), (12000, "cells", 1024)])
+def test_tile_pass_owns_every_point_once_and_prepare_patches_is_undone_by_denormalising(n, tiling, width):
+    from puup.geometry import denormalise_patches
+    from puup.model import default_model_path
+    from puup.pipeline import prepare_patches, tile_pass
+
+    model = Model(default_model_path())
+    p = np.random.default_rng(0).normal(size=(n, 3))
+    points = p / np.linalg.norm(p, axis=1, keepdims=True) * [3.0, 2.0, 1.0] + [100.0, -50.0, 7.0]
+    tiles = tile_pass(points, model)
+    assert tiles.tiling == tiling and tiles.tiles.patches.shape[1] == width
+    owners = np.zeros(n, int)
+    for rows, own in zip(tiles.tiles.patches, tiles.owned):
+        np.add.at(owners, rows[own], 1)
+    assert (owners == 1).all()
+    batch = prepare_patches(points, tiles.tiles.patches[:3], tiles)
+    assert batch.points.shape == (3, width, 3) and batch.points.dtype == np.float32
+    back = denormalise_patches(batch.points, batch.centres, batch.scales)
+    want = np.stack([points[rows][order] for rows, order in zip(tiles.tiles.patches[:3], batch.orders)])
+    np.testing.assert_allclose(back, want, atol=1e-5)
+    scale_rows = model.patch_size if tiling == "cells" else width  # the rows that set each patch's scale
+    first = [np.linalg.norm(batch.points[b][np.argsort(o)][:scale_rows], axis=1).max() for b, o in enumerate(batch.orders)]
+    np.testing.assert_allclose(first, 1.0, atol=1e-6)

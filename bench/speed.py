@@ -37,16 +37,22 @@ EXAMPLE_SCAN = ROOT / "examples" / "milk.pcd"
 
 
 def count_macs(net: dict) -> int:
-    """Multiply-accumulates of one patch through the PU-Net described by `net` (metadata)."""
+    """Multiply-accumulates of one patch through the PU-Net described by `net` (metadata), as the
+    exported graph computes them: a level with input features runs its first layer's feature
+    part once per point of the level below (on ``[0, 0, 0, f_j]``, training/network.py,
+    SetAbstraction.forward) and its xyz part on each grouped offset; 1.00 GFLOP per 256-point
+    patch at the paper's sizes, against 1.22 for every layer on every grouped row."""
     n, r = net["num_points"], net["rate"]
     pts = [n // d for d in net["level_divisors"]]
-    macs, cin = 0, 0
+    macs, cin, below = 0, 0, n
     for s, k, widths in zip(pts, net["nsample"], net["mlps"]):
-        c = cin + 3
-        for w in widths:
+        w0 = widths[0]
+        macs += below * (cin + 3) * w0 + s * k * 3 * w0 if cin else s * k * 3 * w0
+        c = w0
+        for w in widths[1:]:
             macs += s * k * c * w
             c = w
-        cin = widths[-1]
+        cin, below = widths[-1], s
     c = net["feature_channels"]
     macs += sum(s * w[-1] * c for s, w in zip(pts[1:], net["mlps"][1:]))
     concat = c * len(net["mlps"]) + 3

@@ -22,6 +22,7 @@ are in `puup.defaults` (REFINE_*, SPREAD_*, CLAMP_NEIGHBOURS).
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import NamedTuple
 
@@ -117,8 +118,21 @@ def _project_rows(q: np.ndarray, points: np.ndarray, idx: np.ndarray, d: np.ndar
 
 def _use_kernels(n: int) -> bool:
     """Whether a refinement step over ``n`` points runs the compiled kernels (`puup.kernels`): from
-    defaults.KERNEL_MIN_POINTS, where their speed pays for loading numba into the process."""
-    return n >= defaults.KERNEL_MIN_POINTS
+    defaults.KERNEL_MIN_POINTS, where their speed pays for loading numba into the process, and
+    where numba loads (`kernels_available`)."""
+    return n >= defaults.KERNEL_MIN_POINTS and kernels_available()
+
+
+@functools.cache
+def kernels_available() -> bool:
+    """Whether `puup.kernels` loads here. Without numba (no wheel for the platform) or with nowhere
+    to cache its compiled code (numba raises RuntimeError at import), every step runs in numpy,
+    slower, to the same result within 1e-12. Checked once per process."""
+    try:
+        import puup.kernels  # noqa: F401
+    except (ImportError, RuntimeError):
+        return False
+    return True
 
 
 def _run_in_chunks(work, n: int, chunk: int, workers: int) -> None:

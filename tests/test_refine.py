@@ -228,6 +228,27 @@ def test_the_compiled_and_numpy_refinements_agree(monkeypatch):
     assert np.abs(results["compiled"][2] - queries).max() > 1e-3  # the refinement moved them
 
 
+def test_without_numba_large_steps_run_in_numpy_to_the_same_result(monkeypatch):
+    import sys
+
+    from puup import defaults
+
+    rng = np.random.default_rng(5)
+    points = _sphere(2000, 0)
+    queries = points[rng.integers(0, 2000, 3000)] + rng.normal(0, 0.01, (3000, 3))
+    monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", 0)
+    compiled = R.project_to_surface(queries, points)
+    monkeypatch.delitem(sys.modules, "puup.kernels")
+    monkeypatch.setitem(sys.modules, "numba", None)  # `import numba` raises ImportError
+    R.kernels_available.cache_clear()
+    try:
+        assert not R.kernels_available()
+        assert_close(R.project_to_surface(queries, points), compiled, atol=1e-12)
+        assert "puup.kernels" not in sys.modules
+    finally:
+        R.kernels_available.cache_clear()
+
+
 def test_kernels_are_used_only_from_their_threshold(monkeypatch):
     import sys
 

@@ -31,6 +31,12 @@ _RIDGE = 1e-9
 _WEAK_CROSS = 1e-6
 
 
+def _check_indices(idx: np.ndarray, n: int, name: str) -> None:
+    """The compiled loops do not bounds-check: an index outside [0, n) would read other memory."""
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"{name} must index the {n} points, got values in [{idx.min()}, {idx.max()}]")
+
+
 @numba.njit(cache=True, nogil=True)
 def _frame(c00, c11, c22, c01, c02, c12, out):  # pragma: no cover - compiled
     """Orthonormal frame of the symmetric 3 x 3 matrix (c00 .. c12) into out (3, 3): column
@@ -225,9 +231,11 @@ def project_onto_quadrics(queries: np.ndarray, points: np.ndarray, idx: np.ndarr
     dist = np.ascontiguousarray(dist, np.float64)
     if q.ndim != 2 or q.shape[1] != 3 or idx.shape != dist.shape or idx.ndim != 2 or idx.shape[0] != len(q) or idx.shape[1] < 6:
         raise ValueError(f"queries (M, 3), idx and dist (M, k >= 6) expected, got {q.shape}, {idx.shape}, {dist.shape}")
+    points = np.ascontiguousarray(points, np.float64)
+    _check_indices(idx, len(points), "idx")
     out = np.empty_like(q)
     if len(q):
-        _project(q, np.ascontiguousarray(points, np.float64), idx, dist, float(max_move), float(max_residual),
+        _project(q, points, idx, dist, float(max_move), float(max_residual),
                  np.nan if move_limit is None else float(move_limit),
                  np.nan if residual_limit is None else float(residual_limit), out)
     return out
@@ -262,6 +270,7 @@ def spread_step(points: np.ndarray, lo: int, idx: np.ndarray, target: np.ndarray
     if points.ndim != 2 or points.shape[1] != 3 or idx.ndim != 2 or target.shape != (len(idx),) or not 0 <= lo <= len(points) - len(idx):
         raise ValueError(f"points (M, 3), idx (R, k), target (R,) with lo + R <= M expected, got {points.shape}, "
                          f"{idx.shape}, {target.shape}, lo={lo}")
+    _check_indices(idx, len(points), "idx")
     new = np.empty((len(idx), 3), np.float64)
     _spring(points, np.arange(lo, lo + len(idx)), idx, target, float(step), new)
     return new
@@ -299,6 +308,8 @@ def clamp_offsets(queries: np.ndarray, points: np.ndarray, nearest: np.ndarray, 
     if q.ndim != 2 or q.shape[1] != 3 or nearest.shape != (len(q),) or around.ndim != 2 or len(around) != len(points):
         raise ValueError(f"queries (M, 3), nearest (M,), around (N, k) for points (N, 3) expected, got {q.shape}, "
                          f"{nearest.shape}, {around.shape}, {points.shape}")
+    _check_indices(nearest, len(points), "nearest")
+    _check_indices(around, len(points), "around")
     out = np.empty_like(q)
     _clamp(q, points, nearest, around, out)
     return out

@@ -83,3 +83,28 @@ def test_project_onto_quadrics_rejects(args, kwargs, match):
 def test_normal_frames_rejects_bad_shapes():
     with pytest.raises(ValueError, match=r"cov must have shape \(M, 3, 3\), got \(2, 3\)"):
         kernels.normal_frames(np.zeros((2, 3)))
+
+
+def test_the_kernels_refuse_indices_outside_the_points():
+    points, q = np.zeros((10, 3)), np.zeros((2, 3))
+    idx = np.tile(np.arange(6), (2, 1))
+    with pytest.raises(ValueError, match=r"idx must index the 10 points, got values in \[0, 10\]"):
+        kernels.project_onto_quadrics(q, points, idx + np.array([[0, 0, 0, 0, 0, 5], [0] * 6]), np.ones((2, 6)))
+    with pytest.raises(ValueError, match=r"idx must index the 10 points, got values in \[-1, 5\]"):
+        kernels.spread_step(points, 0, idx - np.eye(2, 6, dtype=int), np.ones(2), 0.5)
+    with pytest.raises(ValueError, match=r"nearest must index the 10 points"):
+        kernels.clamp_offsets(q, points, np.array([0, 10]), np.zeros((10, 8), np.int64))
+    with pytest.raises(ValueError, match=r"around must index the 10 points"):
+        kernels.clamp_offsets(q, points, np.array([0, 1]), np.full((10, 8), 12))
+
+
+def test_spread_step_and_clamp_offsets_by_hand():
+    # two points 0.1 apart with targets 0.3: each moves 0.7 x half the 0.2 shortfall away from the other
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    new = kernels.spread_step(points, 0, np.array([[1], [0]]), np.array([0.3, 0.3]), 0.7)
+    assert_close(new, np.array([[-0.07, 0.0, 0.0], [0.17, 0.0, 0.0]]), atol=1e-12)
+    # a point past the end of a row of inputs is pulled back to the last input's reach; one beside it stays
+    row = np.column_stack([np.arange(5.0), np.zeros(5), np.zeros(5)])
+    around = np.array([[1, 2], [0, 2], [1, 3], [2, 4], [3, 2]])
+    out = kernels.clamp_offsets(np.array([[5.5, 0.0, 0.0], [2.0, 0.5, 0.0]]), row, np.array([4, 2]), around)
+    assert_close(out, np.array([[4.0, 0.0, 0.0], [2.0, 0.0, 0.0]]), atol=1e-12)

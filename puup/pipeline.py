@@ -15,8 +15,8 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, index_points,
-                         is_noisy, noisy_denoise_neighbours, project_to_surface, spread_points)
+from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, is_noisy,
+                         noisy_denoise_neighbours, project_to_surface, spread_points)
 from puup.tiling import CellTiling, Tiling, assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -302,11 +302,9 @@ def upsample_pass(
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
-        index = index_points(points)  # one tree and one neighbour query for the four steps
         if spread > 0:  # on the surface first, so that the springs push along it
-            candidates = spread_points(project_to_surface(candidates, points, index=index), points, rate=r, iters=spread,
-                                       index=index)
-        candidates = clamp_to_inputs(project_to_surface(candidates, points, index=index), points, index=index)
+            candidates = spread_points(project_to_surface(candidates, points), points, rate=r, iters=spread)
+        candidates = clamp_to_inputs(project_to_surface(candidates, points), points)
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     t_end = time.perf_counter()

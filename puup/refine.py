@@ -151,49 +151,6 @@ def _run_in_chunks(work, n: int, chunk: int, workers: int) -> None:
         list(pool.map(work, starts))
 
 
-class PointIndex(NamedTuple):
-    """The input points of a refinement, indexed once and shared by its steps (`index_points`):
-    ``points`` (N, 3) float64, the array indexed; ``tree`` its scipy cKDTree; ``dist`` and
-    ``idx`` (N, k + 1) float64 / int64, each point's k + 1 nearest points (itself first,
-    then by distance)."""
-
-    points: np.ndarray
-    tree: object
-    dist: np.ndarray
-    idx: np.ndarray
-
-
-def index_points(points: np.ndarray, *, k: int = max(defaults.SPREAD_DENSITY_NEIGHBOURS, defaults.CLAMP_NEIGHBOURS),
-                 workers: int = -1) -> PointIndex:
-    """Build the `PointIndex` of points (N, 3) float64, N > k, for `project_to_surface`,
-    `spread_points` and `clamp_to_inputs` (``index=``): one tree and one neighbour query
-    instead of one each (the density of the spreading needs the 10 nearest, the clamp the
-    8 nearest). At 1M input points that saves three tree builds and one 9-nearest query,
-    about 3 s of a 1M x4 run."""
-    check_points(points)
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k < len(points):
-        raise ValueError(f"k must be an int in [1, {len(points) - 1}], got {k!r}")
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(points)
-    dist, idx = tree.query(points, k=int(k) + 1, workers=workers)
-    return PointIndex(points, tree, dist, idx)
-
-
-def _indexed(points: np.ndarray, index: PointIndex | None, k: int = 0):
-    """The cKDTree of points: ``index``'s when given (checked to be of this very array, with
-    at least ``k`` neighbours per point), else a new one."""
-    if index is None:
-        from scipy.spatial import cKDTree
-
-        return cKDTree(points)
-    if index.points is not points:
-        raise ValueError("index was built for another array of points; pass index_points(points) of these points")
-    if index.idx.shape[1] - 1 < k:
-        raise ValueError(f"index holds {index.idx.shape[1] - 1} neighbours per point, {k} needed; build it with k >= {k}")
-    return index.tree
-
-
 def project_to_surface(
     queries: np.ndarray,
     points: np.ndarray,
@@ -203,7 +160,6 @@ def project_to_surface(
     max_residual: float = defaults.REFINE_MAX_RESIDUAL,
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
-    index: PointIndex | None = None,
 ) -> np.ndarray:
     """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
 
@@ -216,8 +172,8 @@ def project_to_surface(
     is: the neighbours are not one smooth sheet (the two sides of a thin part, a crease).
     queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
     float64, N >= k, the surface samples they came from. Chunks of ``chunk`` queries run
-    on ``workers`` threads (-1: one per core). index: `index_points(points)` to reuse its
-    tree. Returns (M, 3) float64; the result does not depend on ``chunk`` or ``workers``.
+    on ``workers`` threads (-1: one per core). Returns (M, 3) float64; the result does not
+    depend on ``chunk`` or ``workers``.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -229,7 +185,9 @@ def project_to_surface(
         raise ValueError(f"max_residual must be >= 0, got {max_residual!r}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
-    tree = _indexed(points, index)
+    from scipy.spatial import cKDTree  # heavy import, only here
+
+    tree = cKDTree(points)
     out = np.empty(queries.shape, np.float64)
     compiled = _use_kernels(len(queries))
 
@@ -270,16 +228,14 @@ def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int 
     return out
 
 
-def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int,
-                   workers: int = -1, index: PointIndex | None = None) -> np.ndarray:
+def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int, workers: int = -1) -> np.ndarray:
     """Target spacing (M,) float64 of `rate` x the input density around each query.
 
     The density of the input points near query m is ``k / (pi r_k^2)`` at its nearest
-    input point (r_k: that point's distance to its k-th neighbour, from ``index`` when
-    given); the output has `rate` times as many points, so the target is
-    ``spacing / sqrt(rate * density)``.
+    input point (r_k: that point's distance to its k-th neighbour); the output has `rate`
+    times as many points, so the target is ``spacing / sqrt(rate * density)``.
     """
-    r_k = tree.query(points, k=k + 1, workers=workers)[0][:, -1] if index is None else index.dist[:, k]
+    r_k = tree.query(points, k=k + 1, workers=workers)[0][:, -1]
     density = k / (np.pi * np.maximum(r_k, defaults.MIN_PATCH_RADIUS) ** 2)
     nearest = tree.query(queries, k=1, workers=workers)[1]
     return spacing / np.sqrt(rate * density[nearest])
@@ -307,7 +263,6 @@ def spread_points(
     refresh: int = defaults.SPREAD_REFRESH,
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
-    index: PointIndex | None = None,
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
 
@@ -318,9 +273,8 @@ def spread_points(
     points that are nearer than its target, in proportion to the shortfall (`_spring_step`);
     the neighbour lists are rebuilt every `refresh` iterations (distances every iteration).
     The moves are not constrained to the surface: project_to_surface afterwards. Chunks
-    of `chunk` points run on `workers` threads; the result depends on neither. index:
-    `index_points(points)` to reuse its tree and neighbour lists. Returns (M, 3) float64;
-    iters 0 returns a copy.
+    of `chunk` points run on `workers` threads; the result depends on neither. Returns
+    (M, 3) float64; iters 0 returns a copy.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -338,8 +292,7 @@ def spread_points(
     compiled = _use_kernels(len(out))
     if compiled:
         from puup import kernels
-    target = _local_spacing(out, points, _indexed(points, index, density_k), rate=rate, spacing=spacing, k=density_k,
-                            workers=workers, index=index)
+    target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k, workers=workers)
     idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
         new = np.empty_like(out)
@@ -389,7 +342,7 @@ def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float,
 
 
 def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS,
-                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1, index: PointIndex | None = None) -> np.ndarray:
+                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> np.ndarray:
     """Keep each new point inside the region its nearest input point's neighbours span.
 
     queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
@@ -398,14 +351,16 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     direction has a neighbour and nothing changes; past a tip, an open edge or a scan's rim
     (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
     Chunks of `chunk` queries run on `workers` threads; the result depends on neither.
-    index: `index_points(points)` to reuse its tree and neighbour lists. Returns (M, 3) float64.
+    Returns (M, 3) float64.
     """
     check_points(queries, name="queries")
     check_points(points)
     if not 1 <= k < len(points) or chunk < 1:
         raise ValueError(f"k must be in [1, {len(points) - 1}] and chunk >= 1, got {k!r}, {chunk!r}")
-    tree = _indexed(points, index, k)
-    around = np.ascontiguousarray((tree.query(points, k=k + 1, workers=workers)[1] if index is None else index.idx)[:, 1 : k + 1])
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    around = np.ascontiguousarray(tree.query(points, k=k + 1, workers=workers)[1][:, 1:])
     out = np.empty(queries.shape, np.float64)
     compiled = _use_kernels(len(queries))
     if compiled:

@@ -378,24 +378,3 @@ def test_noisy_denoise_neighbours_with_the_defaults_is_a_schedule():
     assert noisy_denoise_neighbours(NoiseEstimate(t, 1.0, 1.0)) == 0
     ks = [noisy_denoise_neighbours(NoiseEstimate(t + d, 1.0, 1.0)) for d in (1e-6, 0.01, 0.05, 0.2, 1.0)]
     assert ks == sorted(ks) and all(defaults.NOISY_DENOISE_MIN_NEIGHBOURS <= k <= defaults.NOISY_DENOISE_MAX_NEIGHBOURS for k in ks)
-
-
-def test_a_shared_index_gives_the_same_refinement(refine_form):
-    rng = np.random.default_rng(8)
-    points = _sphere(3000, 0) * [1.0, 0.7, 0.5]
-    queries = points[rng.integers(0, 3000, 6000)] + rng.normal(0, 0.01, (6000, 3))
-    index = R.index_points(points)
-    for step in (lambda **kw: R.project_to_surface(queries, points, **kw),
-                 lambda **kw: R.spread_points(queries, points, rate=2, **kw),
-                 lambda **kw: R.clamp_to_inputs(queries * 1.05, points, **kw)):
-        assert np.array_equal(step(index=index), step())
-
-
-def test_an_index_of_other_points_or_too_few_neighbours_is_refused():
-    points = _sphere(500, 0)
-    with pytest.raises(ValueError, match="index was built for another array of points"):
-        R.project_to_surface(points[:10], points, index=R.index_points(points.copy()))
-    with pytest.raises(ValueError, match=r"index holds 4 neighbours per point, 8 needed; build it with k >= 8"):
-        R.clamp_to_inputs(points[:10], points, index=R.index_points(points, k=4))
-    with pytest.raises(ValueError, match=r"k must be an int in \[1, 499\], got 500"):
-        R.index_points(points, k=500)

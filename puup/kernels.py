@@ -309,7 +309,7 @@ def clamp_offsets(queries: np.ndarray, points: np.ndarray, nearest: np.ndarray, 
         raise ValueError(f"queries (M, 3), nearest (M,), around (N, k) for points (N, 3) expected, got {q.shape}, "
                          f"{nearest.shape}, {around.shape}, {points.shape}")
     _check_indices(nearest, len(points), "nearest")
-    _check_indices(around, len(points), "around")
+    _check_indices(around[nearest], len(points), "around")  # the rows this call reads: O(M k), not O(N k) per chunk
     out = np.empty_like(q)
     _clamp(q, points, nearest, around, out)
     return out

@@ -79,7 +79,7 @@ class SetAbstraction(nn.Module):
         Its feature part runs once per point (N rows) and the groups gather it, instead of
         running on all S x nsample grouped rows (`forward_grouped`, the textbook form: the same
         function, equal to 2e-7 in float32); at the paper's sizes that is 18 % fewer
-        multiply-adds, and onnxruntime runs a patch 1.16x faster (256 and 1,024 points). The
+        multiply-adds, and onnxruntime runs a patch 1.16x (1,024 points) to 1.25x (256) faster. The
         xyz part stays on the relative offsets, added in the same Gemm: computed on absolute
         xyz (the whole layer per point, minus ``W_xyz c`` per centroid; 1.21x) the bf16 copy
         rounds two large terms whose difference is the offset, and its errors tripled (mean
@@ -96,7 +96,7 @@ class SetAbstraction(nn.Module):
         per_point = _linear_rows(torch.cat([torch.zeros_like(xyz), features], dim=-1), first.weight, first.bias)
         offsets = gather_points(xyz, idx) - centroids.unsqueeze(2)  # (B, S, K, 3)
         gathered = gather_points(per_point, idx)  # (B, S, K, W)
-        # one Gemm with the gathered rows as its C operand, so onnxruntime fuses the add and the ReLU into it
+        # one Gemm with the gathered rows as its C operand: the add happens inside it, not as a pass of its own
         grouped = torch.addmm(gathered.reshape(-1, gathered.shape[-1]), offsets.reshape(-1, 3), first.weight[:, :3].transpose(0, 1))
         return centroids, _pointwise(self.mlp[1:], grouped.reshape(gathered.shape)).amax(dim=2)
 

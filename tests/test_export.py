@@ -131,3 +131,21 @@ def test_int8_over_tolerance_leaves_no_file(tiny_model, tmp_path):
     with pytest.raises(ValueError, match="the int8 copy differs from"):
         quantize_model(path, tmp_path / "q.onnx", tolerance=1e-9)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_bundled_files_rebuild_in_torch_with_every_weight_by_name(noisy):
+    # `python -m export --from-onnx` and `puup train --init` read the weights back by their torch names:
+    # an export that folds a slice of a weight into an anonymous constant would lose one
+    import onnxruntime as ort
+
+    from export.onnx_export import load_onnx_model
+    from puup.model import default_model_path, default_noisy_model_path
+
+    path = default_noisy_model_path() if noisy else default_model_path()
+    model, meta = load_onnx_model(path)
+    x = random_unit_patches(2, 256, seed=3)
+    want = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"points": x})[0]
+    with torch.no_grad():
+        got = model(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)

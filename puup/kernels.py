@@ -242,9 +242,9 @@ def project_onto_quadrics(queries: np.ndarray, points: np.ndarray, idx: np.ndarr
 
 
 @numba.njit(cache=True, nogil=True)
-def _spring(out, rows, idx, target, step, new):  # pragma: no cover - compiled
-    for r in range(len(rows)):
-        m = rows[r]
+def _spring(out, lo, idx, target, step, new):  # pragma: no cover - compiled
+    for r in range(len(idx)):
+        m = lo + r
         qx, qy, qz = out[m, 0], out[m, 1], out[m, 2]
         sx = sy = sz = 0.0
         for j in range(idx.shape[1]):
@@ -272,7 +272,7 @@ def spread_step(points: np.ndarray, lo: int, idx: np.ndarray, target: np.ndarray
                          f"{idx.shape}, {target.shape}, lo={lo}")
     _check_indices(idx, len(points), "idx")
     new = np.empty((len(idx), 3), np.float64)
-    _spring(points, np.arange(lo, lo + len(idx)), idx, target, float(step), new)
+    _spring(points, int(lo), idx, target, float(step), new)
     return new
 
 

@@ -5,17 +5,7 @@ from conftest import assert_close
 from puup import kernels, refine as R
 
 
-def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
-    rng = np.random.default_rng(4)
-    x = rng.normal(size=(500, 10, 3)) * rng.uniform(0.01, 1, (500, 1, 3))
-    cov = np.matmul(x.transpose(0, 2, 1), x)
-    line = np.outer(np.linspace(-1, 1, 10), [1.0, 2.0, 2.0])[None]  # collinear: repeated zero eigenvalue
-    cov = np.concatenate([cov, np.matmul(line.transpose(0, 2, 1), line), np.zeros((1, 3, 3))])
-    frames = kernels.normal_frames(cov)
-    assert_close(np.matmul(frames.transpose(0, 2, 1), frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
-    _, vecs = np.linalg.eigh(cov[:500])
-    assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)
-    assert abs(frames[500, :, 0] @ [1.0, 2.0, 2.0]) < 1e-9  # a normal of the line
+# normal_frames against eigh, degenerate cases included: tests/test_refine.py, for both forms
 
 
 def test_normal_frames_of_a_diagonal_matrix_by_hand():

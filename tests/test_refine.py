@@ -186,13 +186,17 @@ def test_project_to_surface_leaves_points_between_two_sheets_alone(refine_form):
     assert R.project_to_surface(queries, flat)[0, 2] == pytest.approx(0.0, abs=1e-9)
 
 
-def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods():
+@pytest.mark.parametrize("form", ["numpy", "compiled"])
+def test_normal_frames_match_eigh_and_handle_degenerate_neighbourhoods(form):
+    from puup import kernels
+
+    normal_frames = kernels.normal_frames if form == "compiled" else R._normal_frames
     rng = np.random.default_rng(4)
     x = rng.normal(size=(500, 10, 3)) * rng.uniform(0.01, 1, (500, 1, 3))
     cov = np.matmul(x.transpose(0, 2, 1), x)
     line = np.outer(np.linspace(-1, 1, 10), [1.0, 2.0, 2.0])[None]  # collinear: repeated zero eigenvalue
     cov = np.concatenate([cov, np.matmul(line.transpose(0, 2, 1), line), np.zeros((1, 3, 3))])
-    frames = R._normal_frames(cov)
+    frames = normal_frames(cov)
     assert_close(np.matmul(frames.transpose(0, 2, 1), frames), np.broadcast_to(np.eye(3), frames.shape), atol=1e-12)
     _, vecs = np.linalg.eigh(cov[:500])
     assert_close(np.abs((frames[:500, :, 0] * vecs[:, :, 0]).sum(axis=1)), np.ones(500), atol=1e-9)

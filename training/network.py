@@ -52,11 +52,6 @@ def _pointwise(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return layer(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], -1)
 
 
-def _linear_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """``x @ weight.T + bias`` over the last axis of ``x (..., C)``, on 2-D rows like `_pointwise`."""
-    return torch.nn.functional.linear(x.reshape(-1, x.shape[-1]), weight, bias).reshape(*x.shape[:-1], -1)
-
-
 class SetAbstraction(nn.Module):
     """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool.
 
@@ -93,7 +88,7 @@ class SetAbstraction(nn.Module):
         # (B, N, W): W_f f_j + b, through the whole weight (zeros in the xyz columns): a slice of it would be
         # folded into a new constant by the exporter, and the file would lose `levels.N.mlp.0.weight`
         # (read back by `python -m export --from-onnx` and `puup train --init`)
-        per_point = _linear_rows(torch.cat([torch.zeros_like(xyz), features], dim=-1), first.weight, first.bias)
+        per_point = _pointwise(first, torch.cat([torch.zeros_like(xyz), features], dim=-1))
         offsets = gather_points(xyz, idx) - centroids.unsqueeze(2)  # (B, S, K, 3)
         gathered = gather_points(per_point, idx)  # (B, S, K, W)
         # one Gemm with the gathered rows as its C operand: the add happens inside it, not as a pass of its own

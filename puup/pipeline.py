@@ -15,8 +15,8 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import (NoiseEstimate, clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, is_noisy,
-                         noisy_denoise_neighbours, project_to_surface, spread_points)
+from puup.refine import (NoiseEstimate, denoise_neighbours, denoise_points, estimate_noise, is_noisy, noisy_denoise_neighbours,
+                         refine_candidates)
 from puup.tiling import CellTiling, Tiling, assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -271,7 +271,7 @@ def upsample_pass(
     defaults.CELL_PATCH_POINTS) or "auto": cells for such a model from
     defaults.CELL_MIN_POINTS points, balls otherwise (`choose_tiling`).
 
-    refine: before the FPS merge, refine the network's outputs (puup.refine): project_to_surface
+    refine: before the FPS merge, refine the network's outputs (`refine.refine_candidates`): project_to_surface
     moves them onto the surface of the input points, `spread` iterations of
     spread_points (0: none) push clumped points apart, a second projection puts
     them back on the surface, and clamp_to_inputs keeps them from reaching past
@@ -302,9 +302,7 @@ def upsample_pass(
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
-        if spread > 0:  # on the surface first, so that the springs push along it
-            candidates = spread_points(project_to_surface(candidates, points), points, rate=r, iters=spread)
-        candidates = clamp_to_inputs(project_to_surface(candidates, points), points)
+        candidates = refine_candidates(candidates, points, rate=r, spread=spread)
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     t_end = time.perf_counter()

@@ -12,6 +12,8 @@ refines them in this order (``refine=True``, the default):
 3. `project_to_surface` again puts them back on it;
 4. `clamp_to_inputs`: no new point may reach past the input's tips, open edges and rims.
 
+`refine_candidates` runs the four with one k-d tree of the input.
+
 Each fast function has a slow, obviously-correct ``*_naive`` reference beside it (tested
 one against the other). From ``defaults.KERNEL_MIN_POINTS`` points a step runs its per-point
 loops compiled (`puup.kernels`, equal to the numpy form here to 1e-12). Points are float64;
@@ -151,6 +153,18 @@ def _run_in_chunks(work, n: int, chunk: int, workers: int) -> None:
         list(pool.map(work, starts))
 
 
+def _input_tree(points: np.ndarray, tree):
+    """``tree`` (a scipy.spatial.cKDTree of exactly ``points``, passed by `refine_candidates` so that
+    one tree serves its four steps) after checking its size, or a new one of ``points``."""
+    if tree is None:
+        from scipy.spatial import cKDTree  # heavy import, only here
+
+        return cKDTree(points)
+    if tree.n != len(points):
+        raise ValueError(f"tree holds {tree.n} points but points has {len(points)}; build it from points")
+    return tree
+
+
 def project_to_surface(
     queries: np.ndarray,
     points: np.ndarray,
@@ -160,6 +174,7 @@ def project_to_surface(
     max_residual: float = defaults.REFINE_MAX_RESIDUAL,
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
+    tree=None,
 ) -> np.ndarray:
     """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
 
@@ -172,8 +187,9 @@ def project_to_surface(
     is: the neighbours are not one smooth sheet (the two sides of a thin part, a crease).
     queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
     float64, N >= k, the surface samples they came from. Chunks of ``chunk`` queries run
-    on ``workers`` threads (-1: one per core). Returns (M, 3) float64; the result does not
-    depend on ``chunk`` or ``workers``.
+    on ``workers`` threads (-1: one per core). tree: a scipy.spatial.cKDTree of ``points`` to
+    reuse (None: one is built). Returns (M, 3) float64; the result does not depend on
+    ``chunk`` or ``workers``.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -185,9 +201,7 @@ def project_to_surface(
         raise ValueError(f"max_residual must be >= 0, got {max_residual!r}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
-    from scipy.spatial import cKDTree  # heavy import, only here
-
-    tree = cKDTree(points)
+    tree = _input_tree(points, tree)
     out = np.empty(queries.shape, np.float64)
     compiled = _use_kernels(len(queries))
 
@@ -263,6 +277,7 @@ def spread_points(
     refresh: int = defaults.SPREAD_REFRESH,
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
+    tree=None,
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
 
@@ -273,8 +288,9 @@ def spread_points(
     points that are nearer than its target, in proportion to the shortfall (`_spring_step`);
     the neighbour lists are rebuilt every `refresh` iterations (distances every iteration).
     The moves are not constrained to the surface: project_to_surface afterwards. Chunks
-    of `chunk` points run on `workers` threads; the result depends on neither. Returns
-    (M, 3) float64; iters 0 returns a copy.
+    of `chunk` points run on `workers` threads; the result depends on neither. tree: a
+    scipy.spatial.cKDTree of ``points`` to reuse for the density (None: one is built).
+    Returns (M, 3) float64; iters 0 returns a copy.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -292,16 +308,18 @@ def spread_points(
     compiled = _use_kernels(len(out))
     if compiled:
         from puup import kernels
-    target = _local_spacing(out, points, cKDTree(points), rate=rate, spacing=spacing, k=density_k, workers=workers)
+    target = _local_spacing(out, points, _input_tree(points, tree), rate=rate, spacing=spacing, k=density_k, workers=workers)
     idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
         new = np.empty_like(out)
-        tree = cKDTree(out) if it % refresh == 0 else None
+        # the new points, for their own neighbours; sliding-midpoint splits build in 0.8 s instead of 1.3 s at 4M
+        # points, and query as fast
+        among = cKDTree(out, balanced_tree=False) if it % refresh == 0 else None
 
         def step_chunk(lo: int) -> None:
             q = out[lo : lo + chunk]
-            if tree is not None:
-                idx[lo : lo + chunk] = tree.query(q, k=k + 1, workers=1)[1][:, 1:]
+            if among is not None:
+                idx[lo : lo + chunk] = among.query(q, k=k + 1, workers=1)[1][:, 1:]
             if compiled:
                 new[lo : lo + chunk] = kernels.spread_step(out, lo, idx[lo : lo + chunk], target[lo : lo + chunk], step)
                 return
@@ -342,7 +360,7 @@ def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float,
 
 
 def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS,
-                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> np.ndarray:
+                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1, tree=None) -> np.ndarray:
     """Keep each new point inside the region its nearest input point's neighbours span.
 
     queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
@@ -351,15 +369,14 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     direction has a neighbour and nothing changes; past a tip, an open edge or a scan's rim
     (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
     Chunks of `chunk` queries run on `workers` threads; the result depends on neither.
-    Returns (M, 3) float64.
+    tree: a scipy.spatial.cKDTree of ``points`` to reuse (None: one is built). Returns (M, 3)
+    float64.
     """
     check_points(queries, name="queries")
     check_points(points)
     if not 1 <= k < len(points) or chunk < 1:
         raise ValueError(f"k must be in [1, {len(points) - 1}] and chunk >= 1, got {k!r}, {chunk!r}")
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(points)
+    tree = _input_tree(points, tree)
     around = np.ascontiguousarray(tree.query(points, k=k + 1, workers=workers)[1][:, 1:])
     out = np.empty(queries.shape, np.float64)
     compiled = _use_kernels(len(queries))
@@ -402,6 +419,35 @@ def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = d
         limit = max(0.0, float(((pts[around] - pts[p]) @ (offset / dist)).max()))
         out[m] = pts[p] + offset * min(1.0, limit / dist)
     return out
+
+
+def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float, spread: int = defaults.SPREAD_ITERS,
+                      workers: int = -1) -> np.ndarray:
+    """The whole refinement of one pass, in the module docstring's order: `project_to_surface`,
+    `spread_points` (``spread`` iterations; 0 skips it and the projection before it),
+    `project_to_surface`, `clamp_to_inputs`.
+
+    candidates: (M, 3) float64 network outputs, points: (N, 3) float64 the pass's input, rate:
+    M / N as the model makes it. One k-d tree of the input serves all four steps, built over
+    the input in Morton order (`geometry.order_points_spatially`): each step's result depends
+    on the input's positions, not on their order (up to the order of exact ties), and the
+    queries run ~1.2x faster over an input whose neighbours are near each other in memory
+    (4M candidates from 1M points: 26.0 -> 21.5 s). Returns (M, 3) float64 in the candidates'
+    order.
+    """
+    from scipy.spatial import cKDTree
+
+    from puup.geometry import order_points_spatially
+
+    check_points(candidates, name="candidates")
+    check_points(points)
+    ordered = np.ascontiguousarray(np.asarray(points, np.float64)[order_points_spatially(points)])
+    tree = cKDTree(ordered)
+    if spread > 0:  # on the surface first, so that the springs push along it
+        candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree)
+        candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree)
+    return clamp_to_inputs(project_to_surface(candidates, ordered, workers=workers, tree=tree), ordered, workers=workers,
+                           tree=tree)
 
 
 # ----------------------------------------------------------------------------- noise

@@ -7,7 +7,10 @@ from puup.geometry import (
     centroid_unit_sphere,
     denormalise_patches,
     knn_points,
+    morton_codes,
+    morton_codes_naive,
     normalise_patches,
+    order_points_spatially,
     sample_farthest_points,
     sample_farthest_points_naive,
 )
@@ -160,3 +163,43 @@ def test_knn_points_reuses_a_tree_of_the_same_points():
     assert np.array_equal(a.idx, b.idx) and np.array_equal(a.dists, b.dists)
     with pytest.raises(ValueError, match="tree holds 400 points but points has 500"):
         knn_points(points, queries, 7, tree=cKDTree(points[:400]))
+
+
+def test_morton_codes_hand_case():
+    # the bounding cube is [0, 1]^3: a coordinate of 1 is the top cell, all 21 bits set, which
+    # interleave to every third bit from its axis's own
+    x_bits = sum(1 << (3 * b) for b in range(21))
+    corners = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [0.5, 0, 0]], float)
+    codes = morton_codes(corners)
+    assert codes.dtype == np.uint64
+    # 0.5 of the top cell 2**21 - 1 is cell 2**20 - 1 (truncated): the low 20 of x's bits
+    assert codes.tolist() == [0, x_bits, x_bits << 1, x_bits << 2, 2**63 - 1, x_bits & ((1 << 60) - 1)]
+
+
+@pytest.mark.parametrize("make", [
+    lambda: cloud(300, 4) * 1000 + 5e5,  # georeferenced
+    lambda: np.c_[cloud(200, 5)[:, :2], np.zeros(200)],  # flat: no extent in z
+    lambda: np.repeat(cloud(20, 6), 5, axis=0),  # duplicates
+    lambda: np.ones((7, 3)),  # a single position: no extent at all
+])
+def test_morton_codes_match_naive(make):
+    points = make()
+    assert np.array_equal(morton_codes(points), morton_codes_naive(points))
+
+
+def test_order_points_spatially_puts_neighbours_next_to_each_other():
+    points = _sphere(20000, 7)
+    order = order_points_spatially(points)
+    assert order.dtype == np.int64 and np.array_equal(np.sort(order), np.arange(20000))
+    step = np.linalg.norm(np.diff(points[order], axis=0), axis=1)
+    shuffled = np.linalg.norm(np.diff(points, axis=0), axis=1)  # random order: ~1.3 apart on the unit sphere
+    assert np.median(step) < 0.02 * np.median(shuffled)
+    # ties (equal codes: the same point twice) keep their index order
+    twins = np.concatenate([points[:3], points[:3]])
+    assert order_points_spatially(twins).reshape(3, 2).tolist() == [[i, i + 3] for i in order_points_spatially(points[:3])]
+    assert len(order_points_spatially(np.zeros((0, 3)))) == 0
+
+
+def test_morton_codes_reject_bad_shapes():
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+        morton_codes(np.zeros((4, 2)))

@@ -382,3 +382,32 @@ def test_noisy_denoise_neighbours_with_the_defaults_is_a_schedule():
     assert noisy_denoise_neighbours(NoiseEstimate(t, 1.0, 1.0)) == 0
     ks = [noisy_denoise_neighbours(NoiseEstimate(t + d, 1.0, 1.0)) for d in (1e-6, 0.01, 0.05, 0.2, 1.0)]
     assert ks == sorted(ks) and all(defaults.NOISY_DENOISE_MIN_NEIGHBOURS <= k <= defaults.NOISY_DENOISE_MAX_NEIGHBOURS for k in ks)
+
+
+@pytest.mark.parametrize("spread", [0, 4])
+def test_refine_candidates_is_the_four_steps_over_a_tree_of_the_input_in_morton_order(refine_form, spread):
+    rng = np.random.default_rng(11)
+    points = _sphere(3000, 2) * [1.0, 0.7, 0.4]
+    points = points[rng.permutation(3000)]
+    candidates = points[rng.integers(0, 3000, 12000)] + rng.normal(0, 0.01, (12000, 3))
+    stepwise = candidates
+    if spread:
+        stepwise = R.spread_points(R.project_to_surface(stepwise, points), points, rate=4, iters=spread)
+    stepwise = R.clamp_to_inputs(R.project_to_surface(stepwise, points), points)
+    refined = R.refine_candidates(candidates, points, rate=4, spread=spread)
+    assert refined.shape == (12000, 3) and refined.dtype == np.float64
+    assert_close(refined, stepwise, atol=1e-12)  # the input's order changes nothing
+    assert np.abs(refined - candidates).max() > 1e-3
+
+
+def test_refinement_steps_reject_a_tree_of_other_points():
+    from scipy.spatial import cKDTree
+
+    points = _sphere(500, 0)
+    queries = points[:50] + 0.01
+    wrong = cKDTree(points[:400])
+    for call in (lambda: R.project_to_surface(queries, points, tree=wrong),
+                 lambda: R.spread_points(queries, points, rate=4, tree=wrong),
+                 lambda: R.clamp_to_inputs(queries, points, tree=wrong)):
+        with pytest.raises(ValueError, match="tree holds 400 points but points has 500; build it from points"):
+            call()

@@ -302,7 +302,7 @@ def upsample_pass(
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
-        candidates = refine_candidates(candidates, points, rate=r, spread=spread)
+        candidates = refine_candidates(candidates, points, rate=r, spread=spread, overwrite=True)
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     t_end = time.perf_counter()

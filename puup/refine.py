@@ -165,6 +165,16 @@ def _input_tree(points: np.ndarray, tree):
     return tree
 
 
+def _result_array(out: np.ndarray | None, queries: np.ndarray) -> np.ndarray:
+    """``out`` after checking that it can hold a step's result for ``queries``, or a new array."""
+    if out is None:
+        return np.empty(queries.shape, np.float64)
+    if not (isinstance(out, np.ndarray) and out.shape == queries.shape and out.dtype == np.float64):
+        raise ValueError(f"out must be a float64 array of the queries' shape {queries.shape}, got "
+                         f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
+    return out
+
+
 def project_to_surface(
     queries: np.ndarray,
     points: np.ndarray,
@@ -175,6 +185,7 @@ def project_to_surface(
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
     tree=None,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
 
@@ -188,7 +199,9 @@ def project_to_surface(
     queries: (M, 3) float64 points to project (the network's outputs); points: (N, 3)
     float64, N >= k, the surface samples they came from. Chunks of ``chunk`` queries run
     on ``workers`` threads (-1: one per core). tree: a scipy.spatial.cKDTree of ``points`` to
-    reuse (None: one is built). Returns (M, 3) float64; the result does not depend on
+    reuse (None: one is built). out: an (M, 3) float64 array to write the result into, which
+    may be ``queries`` itself (each chunk reads its rows before writing them); None: a new
+    one. Returns (M, 3) float64 (``out`` when given); the result does not depend on
     ``chunk`` or ``workers``.
     """
     check_points(queries, name="queries")
@@ -201,8 +214,8 @@ def project_to_surface(
         raise ValueError(f"max_residual must be >= 0, got {max_residual!r}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
+    out = _result_array(out, queries)
     tree = _input_tree(points, tree)
-    out = np.empty(queries.shape, np.float64)
     compiled = _use_kernels(len(queries))
 
     def project_chunk(lo: int) -> None:
@@ -242,16 +255,27 @@ def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int 
     return out
 
 
-def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int, workers: int = -1) -> np.ndarray:
+def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int,
+                   chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> np.ndarray:
     """Target spacing (M,) float64 of `rate` x the input density around each query.
 
     The density of the input points near query m is ``k / (pi r_k^2)`` at its nearest
     input point (r_k: that point's distance to its k-th neighbour); the output has `rate`
-    times as many points, so the target is ``spacing / sqrt(rate * density)``.
+    times as many points, so the target is ``spacing / sqrt(rate * density)``. Queried in
+    chunks, so that no (N, k) table is held (176 MB at 1M points and k = 10).
     """
-    r_k = tree.query(points, k=k + 1, workers=workers)[0][:, -1]
+    r_k = np.empty(len(points), np.float64)
+    nearest = np.empty(len(queries), np.intp)
+
+    def radius_chunk(lo: int) -> None:
+        r_k[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[0][:, -1]
+
+    def nearest_chunk(lo: int) -> None:
+        nearest[lo : lo + chunk] = tree.query(queries[lo : lo + chunk], k=1, workers=1)[1]
+
+    _run_in_chunks(radius_chunk, len(points), chunk, workers)
+    _run_in_chunks(nearest_chunk, len(queries), chunk, workers)
     density = k / (np.pi * np.maximum(r_k, defaults.MIN_PATCH_RADIUS) ** 2)
-    nearest = tree.query(queries, k=1, workers=workers)[1]
     return spacing / np.sqrt(rate * density[nearest])
 
 
@@ -278,6 +302,7 @@ def spread_points(
     chunk: int = defaults.REFINE_CHUNK,
     workers: int = -1,
     tree=None,
+    overwrite: bool = False,
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
 
@@ -289,8 +314,10 @@ def spread_points(
     the neighbour lists are rebuilt every `refresh` iterations (distances every iteration).
     The moves are not constrained to the surface: project_to_surface afterwards. Chunks
     of `chunk` points run on `workers` threads; the result depends on neither. tree: a
-    scipy.spatial.cKDTree of ``points`` to reuse for the density (None: one is built).
-    Returns (M, 3) float64; iters 0 returns a copy.
+    scipy.spatial.cKDTree of ``points`` to reuse for the density (None: one is built). The
+    iterations alternate between two arrays; overwrite: ``queries`` (float64) may be one of
+    them, once read (at 4M points each is 96 MB). Returns (M, 3) float64 (with overwrite,
+    possibly ``queries`` itself); iters 0 returns a copy.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -302,16 +329,19 @@ def spread_points(
         raise ValueError(f"k must be in [1, {len(queries) - 1}] and density_k in [1, {len(points) - 1}], got {k!r}, {density_k!r}")
     from scipy.spatial import cKDTree
 
-    out = np.array(queries, np.float64)
     if iters == 0:
-        return out
+        return np.array(queries, np.float64)
+    out = np.asarray(queries, np.float64)
+    owned = overwrite or out is not queries  # whether out may be written once it has been read
+    spare = None  # an array of ours that the next iteration may write
     compiled = _use_kernels(len(out))
     if compiled:
         from puup import kernels
-    target = _local_spacing(out, points, _input_tree(points, tree), rate=rate, spacing=spacing, k=density_k, workers=workers)
+    target = _local_spacing(out, points, _input_tree(points, tree), rate=rate, spacing=spacing, k=density_k, chunk=chunk,
+                            workers=workers)
     idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
-        new = np.empty_like(out)
+        new = spare if spare is not None else np.empty_like(out)
         # the new points, for their own neighbours; sliding-midpoint splits build in 0.8 s instead of 1.3 s at 4M
         # points, and query as fast
         among = cKDTree(out, balanced_tree=False) if it % refresh == 0 else None
@@ -328,6 +358,7 @@ def spread_points(
             new[lo : lo + chunk] = _spring_step(q, neighbours, target[lo : lo + chunk], d, step)
 
         _run_in_chunks(step_chunk, len(out), chunk, workers)
+        spare = out if it > 0 or owned else None
         out = new
     return out
 
@@ -360,7 +391,8 @@ def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float,
 
 
 def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS,
-                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1, tree=None) -> np.ndarray:
+                    chunk: int = defaults.REFINE_CHUNK, workers: int = -1, tree=None,
+                    out: np.ndarray | None = None) -> np.ndarray:
     """Keep each new point inside the region its nearest input point's neighbours span.
 
     queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
@@ -369,16 +401,22 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     direction has a neighbour and nothing changes; past a tip, an open edge or a scan's rim
     (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
     Chunks of `chunk` queries run on `workers` threads; the result depends on neither.
-    tree: a scipy.spatial.cKDTree of ``points`` to reuse (None: one is built). Returns (M, 3)
-    float64.
+    tree: a scipy.spatial.cKDTree of ``points`` to reuse (None: one is built). out: as
+    `project_to_surface`'s (``queries`` itself allowed). Returns (M, 3) float64 (``out``
+    when given).
     """
     check_points(queries, name="queries")
     check_points(points)
     if not 1 <= k < len(points) or chunk < 1:
         raise ValueError(f"k must be in [1, {len(points) - 1}] and chunk >= 1, got {k!r}, {chunk!r}")
+    out = _result_array(out, queries)
     tree = _input_tree(points, tree)
-    around = np.ascontiguousarray(tree.query(points, k=k + 1, workers=workers)[1][:, 1:])
-    out = np.empty(queries.shape, np.float64)
+    around = np.empty((len(points), k), np.int32 if len(points) < 2**31 else np.int64)  # 40 MB, not 80, at 1M points
+
+    def around_chunk(lo: int) -> None:
+        around[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[1][:, 1:]
+
+    _run_in_chunks(around_chunk, len(points), chunk, workers)
     compiled = _use_kernels(len(queries))
     if compiled:
         from puup import kernels
@@ -422,7 +460,7 @@ def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = d
 
 
 def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float, spread: int = defaults.SPREAD_ITERS,
-                      workers: int = -1) -> np.ndarray:
+                      workers: int = -1, overwrite: bool = False) -> np.ndarray:
     """The whole refinement of one pass, in the module docstring's order: `project_to_surface`,
     `spread_points` (``spread`` iterations; 0 skips it and the projection before it),
     `project_to_surface`, `clamp_to_inputs`.
@@ -432,8 +470,12 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     the input in Morton order (`geometry.order_points_spatially`): each step's result depends
     on the input's positions, not on their order (up to the order of exact ties), and the
     queries run ~1.2x faster over an input whose neighbours are near each other in memory
-    (4M candidates from 1M points: 26.0 -> 21.5 s). Returns (M, 3) float64 in the candidates'
-    order.
+    (4M candidates from 1M points: 26.0 -> 20.4 s with the spreading's faster trees). Each step
+    after the spreading writes into the array before it. overwrite: the first step, too,
+    writes into ``candidates``, a float64 array the caller no longer needs (the pipeline's own
+    buffer: at 4M candidates one array is 96 MB, and the refinement's peak holds three fewer
+    than when every step made a new one). Returns (M, 3) float64 in the candidates' order
+    (``candidates`` itself when overwrite and spread is 0).
     """
     from scipy.spatial import cKDTree
 
@@ -444,10 +486,14 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     ordered = np.ascontiguousarray(np.asarray(points, np.float64)[order_points_spatially(points)])
     tree = cKDTree(ordered)
     if spread > 0:  # on the surface first, so that the springs push along it
-        candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree)
-        candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree)
-    return clamp_to_inputs(project_to_surface(candidates, ordered, workers=workers, tree=tree), ordered, workers=workers,
-                           tree=tree)
+        candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=candidates if overwrite else None)
+        # the projection's result is ours (or, with overwrite, the caller's to give)
+        candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree, overwrite=True)
+    # from here on each step writes into the array before it: the spreading's own result, or (no
+    # spreading, overwrite) the caller's
+    own = candidates if spread > 0 or overwrite else None
+    candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=own)
+    return clamp_to_inputs(candidates, ordered, workers=workers, tree=tree, out=candidates)
 
 
 # ----------------------------------------------------------------------------- noise

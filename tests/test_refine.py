@@ -411,3 +411,37 @@ def test_refinement_steps_reject_a_tree_of_other_points():
                  lambda: R.clamp_to_inputs(queries, points, tree=wrong)):
         with pytest.raises(ValueError, match="tree holds 400 points but points has 500; build it from points"):
             call()
+
+
+@pytest.mark.parametrize("iters", [1, 2, 3])
+def test_steps_may_write_into_their_input_to_the_same_result(refine_form, iters):
+    rng = np.random.default_rng(12)
+    points = _sphere(2000, 3)
+    queries = points[rng.integers(0, 2000, 6000)] + rng.normal(0, 0.01, (6000, 3))
+    kept = queries.copy()
+    projected = R.project_to_surface(queries, points)
+    spread = R.spread_points(projected, points, rate=3, iters=iters)
+    clamped = R.clamp_to_inputs(spread, points)
+    refined = R.clamp_to_inputs(R.project_to_surface(spread, points), points)
+    assert np.array_equal(queries, kept)  # without out/overwrite, nothing the caller passed is written
+    a = queries.copy()
+    assert R.project_to_surface(a, points, out=a) is a
+    assert_close(a, projected, atol=0)
+    b = R.spread_points(a, points, rate=3, iters=iters, overwrite=True)
+    assert_close(b, spread, atol=0)
+    assert R.clamp_to_inputs(b, points, out=b) is b
+    assert_close(b, clamped, atol=0)
+    for overwrite in (False, True):
+        c = queries.copy()
+        assert_close(R.refine_candidates(c, points, rate=3, spread=iters, overwrite=overwrite), refined, atol=1e-12)
+        assert np.array_equal(c, queries) != overwrite  # written only when allowed
+
+
+def test_steps_reject_an_out_array_that_cannot_hold_the_result():
+    points = _sphere(500, 0)
+    queries = points[:50] + 0.01
+    for out in (np.empty((50, 3), np.float32), np.empty((49, 3)), [[0.0] * 3] * 50):
+        with pytest.raises(ValueError, match=r"out must be a float64 array of the queries' shape \(50, 3\)"):
+            R.project_to_surface(queries, points, out=out)
+        with pytest.raises(ValueError, match=r"out must be a float64 array of the queries' shape \(50, 3\)"):
+            R.clamp_to_inputs(queries, points, out=out)

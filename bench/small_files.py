@@ -33,9 +33,11 @@ def main() -> None:
     parser.add_argument("--files", type=int, default=22, help="number of files (default 22)")
     parser.add_argument("--points", type=int, default=2048, help="points per file (default 2048)")
     args = parser.parse_args()
-    puup = shutil.which("puup")
+    # the puup of this interpreter's environment first: `.venv/bin/python bench/...` without activating it
+    # leaves that environment's bin off PATH
+    puup = shutil.which("puup", path=str(Path(sys.executable).parent)) or shutil.which("puup")
     if puup is None:
-        fail("no puup on PATH; install the project first (pip install -e .)")
+        fail("no puup beside this Python or on PATH; install the project first (pip install -e .)")
     from puup.io import read_mesh, write_points
     from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
 

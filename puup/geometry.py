@@ -115,22 +115,24 @@ _MORTON_SPREAD = ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F0
 
 
 def _morton_cells(points: np.ndarray) -> np.ndarray:
-    """Each point's cell (N, 3) uint64 in [0, 2**MORTON_BITS) on the grid over the points' bounding cube."""
+    """Each point's cell (N, 3) uint64 in [0, 2**MORTON_BITS) on the grid over the points' bounding cube
+    (finite points; divided by the cube's side first, so that a subnormal side cannot overflow)."""
     lo = points.min(axis=0)
     span = float(np.ptp(points, axis=0).max())
+    frac = (points - lo) / span if span > 0 else np.zeros_like(points)
     top = 2**MORTON_BITS - 1
-    scale = top / span if span > 0 else 0.0
-    return np.minimum((points - lo) * scale, top).astype(np.uint64)
+    return np.minimum(frac * top, top).astype(np.uint64)
 
 
 def morton_codes(points: np.ndarray) -> np.ndarray:
     """Morton (Z-order) codes (N,) uint64 of points (N, 3) float: the bits of each point's
     cell on a 2**MORTON_BITS grid over the points' bounding cube, interleaved x, y, z from
-    the lowest bit. Points close in space mostly get close codes."""
-    check_points(points)
+    the lowest bit. Points close in space mostly get close codes. ValueError on non-finite
+    coordinates."""
+    points = check_points(points, dtype=np.float64, finite=True)
     if len(points) == 0:
         return np.zeros(0, np.uint64)
-    cells = _morton_cells(np.asarray(points, np.float64))
+    cells = _morton_cells(points)
     code = np.zeros(len(cells), np.uint64)
     for axis in range(3):
         v = cells[:, axis].copy()

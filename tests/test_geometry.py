@@ -200,6 +200,21 @@ def test_order_points_spatially_puts_neighbours_next_to_each_other():
     assert len(order_points_spatially(np.zeros((0, 3)))) == 0
 
 
-def test_morton_codes_reject_bad_shapes():
+def test_morton_codes_reject_bad_shapes_and_non_finite_points():
     with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
         morton_codes(np.zeros((4, 2)))
+    bad = cloud(10)
+    bad[3, 1] = np.nan
+    bad[7, 0] = np.inf
+    with pytest.raises(ValueError, match="points must be finite, got non-finite coordinates in 2 of 10 points"):
+        morton_codes(bad)
+
+
+def test_morton_codes_of_a_subnormal_cube_stay_on_the_grid():
+    # a side of 1e-310: top / side would overflow to inf; the cells must still span the grid
+    points = np.array([[0.0, 0.0, 0.0], [1e-310, 0.0, 0.0], [5e-311, 0.0, 0.0]])
+    with np.errstate(all="raise"):
+        codes = morton_codes(points)
+    x_bits = sum(1 << (3 * b) for b in range(21))
+    assert codes[0] == 0 and codes[1] == x_bits and 0 < codes[2] < codes[1]
+    assert np.array_equal(codes, morton_codes_naive(points))

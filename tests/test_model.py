@@ -118,3 +118,34 @@ def test_cuda_without_the_gpu_package_is_named(tiny_model):
         Model(path, device="cuda")
     with pytest.raises(InputError, match="^device must be one of cpu, cuda, got .tpu."):
         Model(path, device="tpu")
+
+
+@pytest.mark.parametrize("precision", ["fp32", "int8"])
+def test_onnxruntime_threads_flush_denormals_to_the_same_outputs(precision):
+    import numpy as np
+    import onnxruntime as ort
+
+    from puup.model import probe_patch
+
+    net = Model(precision=precision)
+    options = net.session.session.get_session_options()
+    assert options.get_session_config_entry("session.set_denormal_as_zero") == "1"
+    plain = ort.InferenceSession(str(net.path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    patches = np.concatenate([probe_patch(net.patch_size)] + [rng.normal(size=(1, net.patch_size, 3)) for _ in range(3)])
+    patches = (patches / np.linalg.norm(patches, axis=2, keepdims=True).max(axis=1, keepdims=True)).astype(np.float32)
+    out = net.run(patches)
+    assert out.shape == (4, net.rate * net.patch_size, 3)
+    np.testing.assert_array_equal(out, plain.run(None, {plain.get_inputs()[0].name: patches})[0])
+    # this (the calling) thread, and threads it starts, still keep IEEE denormals
+    import threading
+
+    def keeps_denormals():
+        tiny = np.array([1e-39], np.float32)
+        return bool(tiny[0] != 0 and (tiny * np.float32(0.5))[0] != 0)
+
+    seen = []
+    worker = threading.Thread(target=lambda: seen.append(keeps_denormals()))
+    worker.start()
+    worker.join()
+    assert keeps_denormals() and seen == [True]

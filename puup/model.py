@@ -358,7 +358,7 @@ class _OnnxruntimeSession:
     input and output shapes, and ``run``. onnxruntime compiles when it loads the file.
 
     The session flushes denormal floats to zero (onnxruntime's ``session.set_denormal_as_zero``:
-    1.05-1.09x here, outputs identical to the bit on the example scan's patches, fp32 and
+    1.05-1.12x here, outputs identical to the bit on the example scan's patches, fp32 and
     int8). onnxruntime sets the flag on its pool threads, and on the thread that creates the
     process's first session; threads inherit it from the thread that starts them. So the
     session is created and run on a thread of its own, and the caller's threads (numpy, the

@@ -470,7 +470,7 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     the input in Morton order (`geometry.order_points_spatially`): each step's result depends
     on the input's positions, not on their order (up to the order of exact ties), and the
     queries run ~1.2x faster over an input whose neighbours are near each other in memory
-    (4M candidates from 1M points: 26.0 -> 20.4 s with the spreading's faster trees). Each step
+    (4M candidates from 1M points: 25.4 -> 20.4 s with the spreading's faster trees). Each step
     after the spreading writes into the array before it. overwrite: the first step, too,
     writes into ``candidates``, a float64 array the caller no longer needs (the pipeline's own
     buffer: at 4M candidates one array is 96 MB, and the refinement's peak holds three fewer

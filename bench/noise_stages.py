@@ -43,7 +43,8 @@ from puup import defaults, metrics
 from puup.io import read_mesh
 from puup.model import Model, default_model_path
 from puup.pipeline import upsample_pass
-from puup.refine import clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, project_to_surface, spread_points
+from puup.refine import (clamp_to_inputs, denoise_neighbours, denoise_points, estimate_noise, project_to_surface,
+                          refine_candidates, spread_points)
 from puup.sampling import normalise_mesh_vertices
 
 RATE = 4
@@ -118,7 +119,7 @@ def refine(variant: str, raw: np.ndarray, points: np.ndarray, candidates: np.nda
     if variant == "spread":
         return spread()
     if variant == "default" or k == 0:
-        return default_from(spread())
+        return refine_candidates(candidates, points, rate=RATE)  # what upsample_pass runs
     wide_k = min(max(defaults.REFINE_NEIGHBOURS, k), len(points))
     if variant in ("wide", "wide-post"):
         c = spread_points(project_to_surface(candidates, points, k=wide_k, max_residual=1.0), points, rate=RATE)

@@ -477,14 +477,12 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     than when every step made a new one). Returns (M, 3) float64 in the candidates' order
     (``candidates`` itself when overwrite and spread is 0).
     """
-    from scipy.spatial import cKDTree
-
     from puup.geometry import order_points_spatially
 
     check_points(candidates, name="candidates")
     check_points(points)
     ordered = np.ascontiguousarray(np.asarray(points, np.float64)[order_points_spatially(points)])
-    tree = cKDTree(ordered)
+    tree = _input_tree(ordered, None)
     if spread > 0:  # on the surface first, so that the springs push along it
         candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=candidates if overwrite else None)
         # the projection's result is ours (or, with overwrite, the caller's to give)

@@ -46,6 +46,9 @@ REFINE_CHUNK = 16384
 # candidate of the whole refinement (9.65 -> 6.96 s for 1M candidates from 250,000 points, 2 cores), so they pay
 # from ~220,000 candidates: a 2,048-point file (8,192 candidates) never loads numba.
 KERNEL_MIN_POINTS = 200_000
+# refine.nearest_among: a moved point's nearest input, found among its query's k nearest, is trusted only when
+# it beats the bound that makes it certain by this relative margin (rounding); else the k-d tree finds it.
+NEAREST_MARGIN = 1e-9
 # Noise estimate of the input (refine.estimate_noise): neighbours of the quadric each sampled point is compared
 # with (the refinement's own 10), and how many points are sampled (seeded; all of a smaller cloud).
 NOISE_NEIGHBOURS = 10

@@ -29,6 +29,7 @@ _RIDGE = 1e-9
 # A cross product of two rows of cov - lambda I this small (relative to cov's largest entry,
 # squared) means a repeated smallest eigenvalue: the frame falls back to numpy's eigh.
 _WEAK_CROSS = 1e-6
+_SURE = 1.0 - defaults.NEAREST_MARGIN  # `nearest_among`: see defaults.NEAREST_MARGIN
 
 
 def _check_indices(idx: np.ndarray, n: int, name: str) -> None:
@@ -312,4 +313,34 @@ def clamp_offsets(queries: np.ndarray, points: np.ndarray, nearest: np.ndarray, 
     _check_indices(around[nearest], len(points), "around")  # the rows this call reads: O(M k), not O(N k) per chunk
     out = np.empty_like(q)
     _clamp(q, points, nearest, around, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_among(moved, queries, points, idx, d, out):  # pragma: no cover - compiled
+    m_count, k = idx.shape
+    for m in range(m_count):
+        best, best_d2 = -1, math.inf
+        for j in range(k):
+            p = idx[m, j]
+            dx, dy, dz = points[p, 0] - moved[m, 0], points[p, 1] - moved[m, 1], points[p, 2] - moved[m, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 < best_d2:
+                best, best_d2 = p, d2
+        sx, sy, sz = moved[m, 0] - queries[m, 0], moved[m, 1] - queries[m, 1], moved[m, 2] - queries[m, 2]
+        slack = (d[m, k - 1] - math.sqrt(sx * sx + sy * sy + sz * sz)) * _SURE
+        out[m] = best if math.sqrt(best_d2) < slack else -1
+
+
+def nearest_among(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """`puup.refine.nearest_among`'s loop, compiled: the same arguments and result."""
+    moved, queries = np.ascontiguousarray(moved, np.float64), np.ascontiguousarray(queries, np.float64)
+    idx, dist = np.ascontiguousarray(idx), np.ascontiguousarray(dist, np.float64)
+    if moved.shape != queries.shape or moved.ndim != 2 or idx.shape != dist.shape or idx.shape[:1] != moved.shape[:1]:
+        raise ValueError(f"moved and queries (M, 3), idx and dist (M, k) expected, got {moved.shape}, {queries.shape}, "
+                         f"{idx.shape}, {dist.shape}")
+    points = np.ascontiguousarray(points, np.float64)
+    _check_indices(idx, len(points), "idx")
+    out = np.empty(len(moved), np.int64)
+    _nearest_among(moved, queries, points, idx, dist, out)
     return out

@@ -165,6 +165,17 @@ def _input_tree(points: np.ndarray, tree):
     return tree
 
 
+def _check_given(array: np.ndarray | None, shape: tuple[int, ...], name: str, kind: str) -> None:
+    """ValueError unless ``array`` is None or a numpy array of ``shape`` whose dtype is of ``kind``
+    ("i": integer, "f": float): a table a step was handed instead of querying it."""
+    if array is None:
+        return
+    if not (isinstance(array, np.ndarray) and array.shape == shape and array.dtype.kind == kind):
+        what = {"i": "an integer", "f": "a float"}[kind]
+        raise ValueError(f"{name} must be {what} array of shape {shape}, got "
+                         f"{getattr(array, 'dtype', type(array).__name__)} {getattr(array, 'shape', '')}")
+
+
 def _result_array(out: np.ndarray | None, queries: np.ndarray) -> np.ndarray:
     """``out`` after checking that it can hold a step's result for ``queries``, or a new array."""
     if out is None:
@@ -173,6 +184,67 @@ def _result_array(out: np.ndarray | None, queries: np.ndarray) -> np.ndarray:
         raise ValueError(f"out must be a float64 array of the queries' shape {queries.shape}, got "
                          f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
     return out
+
+
+def nearest_among(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """The nearest of ``points`` to each ``moved`` point (M, 3), found among its query's k nearest
+    where that is certain, else -1: (M,) int64.
+
+    queries (M, 3) are where the moved points were, idx and dist (M, k) their k nearest points and
+    distances, sorted (a k-d tree query). Every point outside those k is at least d_k from the
+    query, so at least ``d_k - |moved - query|`` from the moved point: one of the k nearer than that
+    (by defaults.NEAREST_MARGIN) is the nearest of all. After a projection (moves of at most the
+    nearest input's distance) that holds for nearly every point, and the next step needs no
+    k-d tree query of its own. Ties between equally near points may pick another of them than
+    the tree would."""
+    nb = points[idx] - moved[:, None, :]
+    d2 = np.einsum("mkc,mkc->mk", nb, nb)
+    col = np.argmin(d2, axis=1)
+    rows = np.arange(len(idx))
+    slack = (dist[:, -1] - np.sqrt(((moved - queries) ** 2).sum(axis=1))) * (1.0 - defaults.NEAREST_MARGIN)
+    return np.where(np.sqrt(d2[rows, col]) < slack, idx[rows, col], -1).astype(np.int64)
+
+
+def _nearest_after_move(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, idx: np.ndarray, dist: np.ndarray,
+                        tree, compiled: bool) -> np.ndarray:
+    """`nearest_among`, with the k-d tree's answer where it returns -1: (M,) int64, exact."""
+    if compiled:
+        from puup import kernels
+
+        found = kernels.nearest_among(moved, queries, points, idx, dist)
+    else:
+        found = nearest_among(moved, queries, points, idx, dist)
+    missed = found < 0
+    if missed.any():
+        found[missed] = tree.query(moved[missed], k=1, workers=1)[1]
+    return found
+
+
+def _index_array(n: int, *shape: int) -> np.ndarray:
+    """An empty integer array of indices into ``n`` points: int32 where that holds them (half the memory)."""
+    return np.empty(shape, np.int32 if n < 2**31 else np.int64)
+
+
+def input_neighbours(points: np.ndarray, tree, *, radius_k: int, around_k: int, chunk: int = defaults.REFINE_CHUNK,
+                     workers: int = -1) -> tuple[np.ndarray | None, np.ndarray]:
+    """From one k-d tree query of ``points`` against their own tree, each point's distance to its
+    ``radius_k``-th nearest other point (N,) float64 (None for radius_k 0), and the indices of its
+    ``around_k`` nearest other points (N, around_k) int32 (int64 past 2^31 points), nearest first;
+    the point itself, at distance 0, is not counted. `refine_candidates` queries them once for
+    the spreading's density (`spread_points`'s radii) and the clamp's regions (`clamp_to_inputs`'s
+    around), where each step used to query its own."""
+    k = max(radius_k, around_k)
+    radii = np.empty(len(points), np.float64) if radius_k > 0 else None
+    around = _index_array(len(points), len(points), around_k)
+
+    def work(lo: int) -> None:
+        d, i = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)
+        if radii is not None:
+            radii[lo : lo + chunk] = d[:, radius_k]
+        around[lo : lo + chunk] = i[:, 1 : around_k + 1]
+
+    _run_in_chunks(work, len(points), chunk, workers)
+    return radii, around
 
 
 def project_to_surface(
@@ -186,6 +258,7 @@ def project_to_surface(
     workers: int = -1,
     tree=None,
     out: np.ndarray | None = None,
+    nearest: np.ndarray | None = None,
 ) -> np.ndarray:
     """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
 
@@ -201,8 +274,9 @@ def project_to_surface(
     on ``workers`` threads (-1: one per core). tree: a scipy.spatial.cKDTree of ``points`` to
     reuse (None: one is built). out: an (M, 3) float64 array to write the result into, which
     may be ``queries`` itself (each chunk reads its rows before writing them); None: a new
-    one. Returns (M, 3) float64 (``out`` when given); the result does not depend on
-    ``chunk`` or ``workers``.
+    one. nearest: an (M,) integer array to fill with the index of each result's nearest point
+    (`nearest_among`, the tree where that is unsure), for a next step that needs it. Returns
+    (M, 3) float64 (``out`` when given); the result does not depend on ``chunk`` or ``workers``.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -215,13 +289,17 @@ def project_to_surface(
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
     out = _result_array(out, queries)
+    _check_given(nearest, (len(queries),), "nearest", "i")
     tree = _input_tree(points, tree)
     compiled = _use_kernels(len(queries))
 
     def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
         d, i = tree.query(q, k=int(k), workers=1)
-        out[lo : lo + chunk] = _project_rows(q, points, i, d, compiled, max_move=max_move, max_residual=max_residual)
+        moved = _project_rows(q, points, i, d, compiled, max_move=max_move, max_residual=max_residual)
+        if nearest is not None:  # before the write: q may be a view of out
+            nearest[lo : lo + chunk] = _nearest_after_move(moved, q, points, i, d, tree, compiled)
+        out[lo : lo + chunk] = moved
 
     _run_in_chunks(project_chunk, len(queries), chunk, workers)
     return out
@@ -256,26 +334,31 @@ def project_to_surface_naive(queries: np.ndarray, points: np.ndarray, *, k: int 
 
 
 def _local_spacing(queries: np.ndarray, points: np.ndarray, tree, *, rate: float, spacing: float, k: int,
-                   chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> np.ndarray:
+                   chunk: int = defaults.REFINE_CHUNK, workers: int = -1, radii: np.ndarray | None = None,
+                   nearest: np.ndarray | None = None) -> np.ndarray:
     """Target spacing (M,) float64 of `rate` x the input density around each query.
 
     The density of the input points near query m is ``k / (pi r_k^2)`` at its nearest
     input point (r_k: that point's distance to its k-th neighbour); the output has `rate`
     times as many points, so the target is ``spacing / sqrt(rate * density)``. Queried in
-    chunks, so that no (N, k) table is held (176 MB at 1M points and k = 10).
+    chunks, so that no (N, k) table is held (176 MB at 1M points and k = 10). radii (N,) r_k
+    and nearest (M,) each query's nearest input, when the caller has them (`spread_points`).
     """
-    r_k = np.empty(len(points), np.float64)
-    nearest = np.empty(len(queries), np.intp)
+    if radii is None:
+        radii = np.empty(len(points), np.float64)
 
-    def radius_chunk(lo: int) -> None:
-        r_k[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[0][:, -1]
+        def radius_chunk(lo: int) -> None:
+            radii[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[0][:, -1]
 
-    def nearest_chunk(lo: int) -> None:
-        nearest[lo : lo + chunk] = tree.query(queries[lo : lo + chunk], k=1, workers=1)[1]
+        _run_in_chunks(radius_chunk, len(points), chunk, workers)
+    if nearest is None:
+        nearest = _index_array(len(points), len(queries))
 
-    _run_in_chunks(radius_chunk, len(points), chunk, workers)
-    _run_in_chunks(nearest_chunk, len(queries), chunk, workers)
-    density = k / (np.pi * np.maximum(r_k, defaults.MIN_PATCH_RADIUS) ** 2)
+        def nearest_chunk(lo: int) -> None:
+            nearest[lo : lo + chunk] = tree.query(queries[lo : lo + chunk], k=1, workers=1)[1]
+
+        _run_in_chunks(nearest_chunk, len(queries), chunk, workers)
+    density = k / (np.pi * np.maximum(radii, defaults.MIN_PATCH_RADIUS) ** 2)
     return spacing / np.sqrt(rate * density[nearest])
 
 
@@ -303,6 +386,8 @@ def spread_points(
     workers: int = -1,
     tree=None,
     overwrite: bool = False,
+    radii: np.ndarray | None = None,
+    nearest: np.ndarray | None = None,
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
 
@@ -317,7 +402,10 @@ def spread_points(
     scipy.spatial.cKDTree of ``points`` to reuse for the density (None: one is built). The
     iterations alternate between two arrays; overwrite: ``queries`` (float64) may be one of
     them, once read (at 4M points each is 96 MB). Returns (M, 3) float64 (with overwrite,
-    possibly ``queries`` itself); iters 0 returns a copy.
+    possibly ``queries`` itself); iters 0 returns a copy. radii: (N,) each input point's
+    distance to its ``density_k``-th nearest other input, and nearest: (M,) the index of each
+    query's nearest input, when the caller has them (`refine_candidates`: `input_neighbours`,
+    and the projection before, ``project_to_surface(nearest=...)``); None: queried here.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -337,8 +425,10 @@ def spread_points(
     compiled = _use_kernels(len(out))
     if compiled:
         from puup import kernels
+    _check_given(radii, (len(points),), "radii", "f")
+    _check_given(nearest, (len(out),), "nearest", "i")
     target = _local_spacing(out, points, _input_tree(points, tree), rate=rate, spacing=spacing, k=density_k, chunk=chunk,
-                            workers=workers)
+                            workers=workers, radii=radii, nearest=nearest)
     idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
     for it in range(iters):
         new = spare if spare is not None else np.empty_like(out)
@@ -392,7 +482,8 @@ def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float,
 
 def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = defaults.CLAMP_NEIGHBOURS,
                     chunk: int = defaults.REFINE_CHUNK, workers: int = -1, tree=None,
-                    out: np.ndarray | None = None) -> np.ndarray:
+                    out: np.ndarray | None = None, around: np.ndarray | None = None,
+                    nearest: np.ndarray | None = None) -> np.ndarray:
     """Keep each new point inside the region its nearest input point's neighbours span.
 
     queries: (M, 3) float64, points: (N, 3) float64 inputs, N > k. For a query q with
@@ -402,7 +493,9 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     (no neighbour that way) q is pulled back towards p, so new points never extend the cloud.
     Chunks of `chunk` queries run on `workers` threads; the result depends on neither.
     tree: a scipy.spatial.cKDTree of ``points`` to reuse (None: one is built). out: as
-    `project_to_surface`'s (``queries`` itself allowed). Returns (M, 3) float64 (``out``
+    `project_to_surface`'s (``queries`` itself allowed). around: (N, k) integer indices of each
+    input's k nearest other inputs, and nearest: (M,) of each query's nearest input, when the
+    caller has them (`refine_candidates`); None: queried here. Returns (M, 3) float64 (``out``
     when given).
     """
     check_points(queries, name="queries")
@@ -410,20 +503,24 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
     if not 1 <= k < len(points) or chunk < 1:
         raise ValueError(f"k must be in [1, {len(points) - 1}] and chunk >= 1, got {k!r}, {chunk!r}")
     out = _result_array(out, queries)
+    _check_given(around, (len(points), k), "around", "i")
+    _check_given(nearest, (len(queries),), "nearest", "i")
     tree = _input_tree(points, tree)
-    around = np.empty((len(points), k), np.int32 if len(points) < 2**31 else np.int64)  # 40 MB, not 80, at 1M points
+    if around is None:
+        around = _index_array(len(points), len(points), k)  # 32 MB, not 64, at 1M points
 
-    def around_chunk(lo: int) -> None:
-        around[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[1][:, 1:]
+        def around_chunk(lo: int) -> None:
+            around[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[1][:, 1:]
 
-    _run_in_chunks(around_chunk, len(points), chunk, workers)
+        _run_in_chunks(around_chunk, len(points), chunk, workers)
     compiled = _use_kernels(len(queries))
     if compiled:
         from puup import kernels
+    given = nearest
 
     def clamp_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
-        nearest = tree.query(q, k=1, workers=1)[1]
+        nearest = tree.query(q, k=1, workers=1)[1] if given is None else given[lo : lo + chunk]
         if compiled:
             out[lo : lo + chunk] = kernels.clamp_offsets(q, points, nearest, around)
             return
@@ -470,8 +567,12 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     the input in Morton order (`geometry.order_points_spatially`): each step's result depends
     on the input's positions, not on their order (up to the order of exact ties), and the
     queries run ~1.2x faster over an input whose neighbours are near each other in memory
-    (4M candidates from 1M points: 25.4 -> 20.4 s with the spreading's faster trees). Each step
-    after the spreading writes into the array before it. overwrite: the first step, too,
+    (4M candidates from 1M points: 25.4 -> 20.4 s with the spreading's faster trees). The inputs'
+    own neighbours are queried once for the spreading's density and the clamp (`input_neighbours`),
+    and each projection reports its results' nearest inputs for the step after it (`nearest_among`:
+    certain for all but 13 of 2M candidates there, the tree answers those), so neither step queries
+    the tree for them: 23.1 -> 18.4 s (medians of three alternating runs), the result identical.
+    Each step after the spreading writes into the array before it. overwrite: the first step, too,
     writes into ``candidates``, a float64 array the caller no longer needs (the pipeline's own
     buffer: at 4M candidates one array is 96 MB, and the refinement's peak holds three fewer
     than when every step made a new one). Returns (M, 3) float64 in the candidates' order
@@ -483,15 +584,21 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     check_points(points)
     ordered = np.ascontiguousarray(np.asarray(points, np.float64)[order_points_spatially(points)])
     tree = _input_tree(ordered, None)
+    # the inputs' own neighbours, queried once for the spreading's density and the clamp's regions
+    radii, around = input_neighbours(ordered, tree, radius_k=defaults.SPREAD_DENSITY_NEIGHBOURS if spread > 0 else 0,
+                                     around_k=defaults.CLAMP_NEIGHBOURS, workers=workers)
+    nearest = _index_array(len(ordered), len(candidates))  # each step's nearest input, from the projection before it
     if spread > 0:  # on the surface first, so that the springs push along it
-        candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=candidates if overwrite else None)
+        candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=candidates if overwrite else None,
+                                        nearest=nearest)
         # the projection's result is ours (or, with overwrite, the caller's to give)
-        candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree, overwrite=True)
+        candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree, overwrite=True,
+                                   radii=radii, nearest=nearest)
     # from here on each step writes into the array before it: the spreading's own result, or (no
     # spreading, overwrite) the caller's
     own = candidates if spread > 0 or overwrite else None
-    candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=own)
-    return clamp_to_inputs(candidates, ordered, workers=workers, tree=tree, out=candidates)
+    candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=own, nearest=nearest)
+    return clamp_to_inputs(candidates, ordered, workers=workers, tree=tree, out=candidates, around=around, nearest=nearest)
 
 
 # ----------------------------------------------------------------------------- noise

@@ -445,3 +445,89 @@ def test_steps_reject_an_out_array_that_cannot_hold_the_result():
             R.project_to_surface(queries, points, out=out)
         with pytest.raises(ValueError, match=r"out must be a float64 array of the queries' shape \(50, 3\)"):
             R.clamp_to_inputs(queries, points, out=out)
+
+
+# --- one query for two steps: nearest inputs after a move, the inputs' own neighbours ------
+
+
+@pytest.mark.parametrize("form", ["numpy", "compiled"])
+def test_nearest_among_is_the_nearest_point_or_says_it_is_unsure(form):
+    from scipy.spatial import cKDTree
+
+    from puup import kernels
+
+    rng = np.random.default_rng(21)
+    points = rng.uniform(-1, 1, (5000, 3))
+    tree = cKDTree(points)
+    queries = rng.uniform(-1, 1, (4000, 3))
+    dist, idx = tree.query(queries, k=10)
+    moves = rng.normal(size=(4000, 3)) * (dist[:, :1] * rng.uniform(0, 1, (4000, 1)))  # moves about as long as the nearest's distance
+    moved = queries + moves
+    fn = kernels.nearest_among if form == "compiled" else R.nearest_among
+    found = fn(moved, queries, points, idx, dist)
+    assert found.shape == (4000,) and found.dtype == np.int64
+    truth = tree.query(moved, k=1)[1]
+    sure = found >= 0
+    assert np.array_equal(found[sure], truth[sure])  # never wrong where it answers
+    step = np.linalg.norm(moves, axis=1)
+    bound = dist[:, -1] - step
+    assert not sure[np.linalg.norm(points[truth] - moved, axis=1) >= bound].any()  # unsure wherever no bound holds
+    assert 0.5 < sure.mean() < 1.0  # moves this large leave some unsure
+    assert np.array_equal(found, R.nearest_among(moved, queries, points, idx, dist))  # both forms, to the index
+    assert np.array_equal(fn(queries, queries, points, idx, dist), idx[:, 0])  # no move: the query's nearest
+
+
+def test_projection_reports_the_exact_nearest_input_of_each_result(refine_form):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(22)
+    points = _sphere(3000, 4) * [1.0, 0.7, 0.4]
+    queries = points[rng.integers(0, 3000, 9000)] + rng.normal(0, 0.02, (9000, 3))
+    nearest = np.full(9000, -7, np.int32)
+    out = R.project_to_surface(queries, points, nearest=nearest)
+    assert_close(out, R.project_to_surface(queries, points), atol=0)  # the result is the projection's own
+    assert np.array_equal(nearest, cKDTree(points).query(out, k=1)[1])
+    inplace, again = queries.copy(), np.empty(9000, np.int64)
+    R.project_to_surface(inplace, points, out=inplace, nearest=again)  # each chunk reads its rows before writing
+    assert np.array_equal(again, nearest)
+
+
+def test_input_neighbours_are_the_queries_each_step_made():
+    from scipy.spatial import cKDTree
+
+    points = _sphere(2000, 5)
+    tree = cKDTree(points)
+    radii, around = R.input_neighbours(points, tree, radius_k=10, around_k=8, chunk=300, workers=2)
+    d, i = tree.query(points, k=11)
+    assert radii.shape == (2000,) and around.shape == (2000, 8) and around.dtype == np.int32
+    assert_close(radii, d[:, 10], atol=0)
+    assert np.array_equal(around, i[:, 1:9])
+    none, just = R.input_neighbours(points, tree, radius_k=0, around_k=8)
+    assert none is None and np.array_equal(just, around)
+
+
+def test_steps_given_the_tables_they_would_query_give_the_same_result(refine_form):
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(23)
+    points = _sphere(2500, 6)
+    queries = points[rng.integers(0, 2500, 7500)] + rng.normal(0, 0.01, (7500, 3))
+    tree = cKDTree(points)
+    radii, around = R.input_neighbours(points, tree, radius_k=10, around_k=8)
+    nearest = tree.query(queries, k=1)[1].astype(np.int32)
+    assert_close(R.spread_points(queries, points, rate=3, radii=radii, nearest=nearest),
+                 R.spread_points(queries, points, rate=3), atol=0)
+    assert_close(R.clamp_to_inputs(queries, points, around=around, nearest=nearest), R.clamp_to_inputs(queries, points), atol=0)
+
+
+def test_steps_reject_tables_of_the_wrong_shape_or_kind():
+    points = _sphere(500, 0)
+    queries = points[:50] + 0.01
+    with pytest.raises(ValueError, match=r"nearest must be an integer array of shape \(50,\), got float64 \(50,\)"):
+        R.project_to_surface(queries, points, nearest=np.zeros(50))
+    with pytest.raises(ValueError, match=r"radii must be a float array of shape \(500,\), got float64 \(499,\)"):
+        R.spread_points(queries, points, rate=4, radii=np.ones(499))
+    with pytest.raises(ValueError, match=r"around must be an integer array of shape \(500, 8\), got int64 \(500, 9\)"):
+        R.clamp_to_inputs(queries, points, around=np.zeros((500, 9), np.int64))
+    with pytest.raises(ValueError, match=r"nearest must be an integer array of shape \(50,\), got int32 \(51,\)"):
+        R.clamp_to_inputs(queries, points, nearest=np.zeros(51, np.int32))

@@ -28,6 +28,7 @@ def sample_farthest_points(
     exact: bool | None = None,
     bucket_height: int | None = None,
     centre: bool = True,
+    compiled: bool = False,
 ) -> np.ndarray:
     """Farthest point sampling: indices of `k` points, each farthest from those before.
 
@@ -42,6 +43,8 @@ def sample_farthest_points(
     centre: subtract the mean before the float32 cast, so georeferenced coordinates keep
     their precision; False casts the coordinates as they are (training's patches, already
     in the unit sphere, keep the points they were built with).
+    compiled: run the exact search as `puup.kernels.farthest_point_order` (the same indices;
+    it releases the GIL, so several patches can be ordered at once) instead of fpsample.
     Returns idx: (k,) int64, distinct, into points. Deterministic for a given input.
     """
     import fpsample
@@ -57,7 +60,11 @@ def sample_farthest_points(
     pts = np.ascontiguousarray(points - points.mean(0) if centre else points, dtype=np.float32)
     if exact is None:
         exact = n <= EXACT_FPS_MAX_POINTS
-    if exact:
+    if exact and compiled:
+        from puup import kernels
+
+        idx = kernels.farthest_point_order(pts, k, start)
+    elif exact:
         idx = fpsample.fps_sampling(pts, k, start_idx=start)
     else:
         h = bucket_height if bucket_height is not None else int(min(defaults.FPS_BUCKET_HEIGHT, np.floor(np.log2(n))))

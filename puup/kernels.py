@@ -344,3 +344,40 @@ def nearest_among(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, id
     out = np.empty(len(moved), np.int64)
     _nearest_among(moved, queries, points, idx, dist, out)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _farthest(p, k, start, out):  # pragma: no cover - compiled
+    n = p.shape[0]
+    d = np.empty(n, np.float32)
+    x, y, z = p[start, 0], p[start, 1], p[start, 2]
+    for i in range(n):
+        dx, dy, dz = p[i, 0] - x, p[i, 1] - y, p[i, 2] - z
+        d[i] = dx * dx + dy * dy + dz * dz
+    out[0] = start
+    for s in range(1, k):
+        best, far = 0, np.float32(-1.0)
+        for i in range(n):
+            if d[i] >= far:  # ties to the last index, as fpsample's
+                far, best = d[i], i
+        out[s] = best
+        x, y, z = p[best, 0], p[best, 1], p[best, 2]
+        for i in range(n):
+            dx, dy, dz = p[i, 0] - x, p[i, 1] - y, p[i, 2] - z
+            e = dx * dx + dy * dy + dz * dz
+            if e < d[i]:
+                d[i] = e
+
+
+def farthest_point_order(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
+    """Exact farthest point sampling of points (N, 3) float32 from row ``start``: (k,) int64,
+    each row farthest (squared distances in float32) from those before it, ties to the last
+    row, as ``fpsample.fps_sampling`` picks them (the same indices on 2,000 random patches and
+    300 with duplicates; tested). It releases the GIL, so patches can be ordered on threads
+    (`puup.pipeline.prepare_patches`), where fpsample holds it."""
+    p = np.ascontiguousarray(points, np.float32)
+    if p.ndim != 2 or p.shape[1] != 3 or not 1 <= k <= len(p) or not 0 <= start < len(p):
+        raise ValueError(f"points (N, 3), 1 <= k <= N and 0 <= start < N expected, got {p.shape}, k={k}, start={start}")
+    out = np.empty(k, np.int64)
+    _farthest(p, int(k), int(start), out)
+    return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,8 +16,8 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import (NoiseEstimate, denoise_neighbours, denoise_points, estimate_noise, is_noisy, noisy_denoise_neighbours,
-                         refine_candidates)
+from puup.refine import (NoiseEstimate, denoise_neighbours, denoise_points, estimate_noise, is_noisy, kernels_available,
+                         noisy_denoise_neighbours, refine_candidates)
 from puup.tiling import CellTiling, Tiling, assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -244,12 +245,35 @@ class NetworkBatch(NamedTuple):
     scales: np.ndarray
 
 
-def prepare_patches(points: np.ndarray, rows: np.ndarray, tiles: PassTiles) -> NetworkBatch:
+def prepare_patches(points: np.ndarray, rows: np.ndarray, tiles: PassTiles, *, pool=None) -> NetworkBatch:
     """Normalise and order the patches ``rows`` (B, P) int64 (rows of `tile_pass`'s
-    ``tiles.patches``) of points (N, 3) float64 for the network."""
+    ``tiles.patches``) of points (N, 3) float64 for the network. pool: a
+    concurrent.futures executor to order the patches on, with the compiled FPS
+    (`order_patch_fps(compiled=True)`, the same order); None: one after another, with fpsample."""
     norm = normalise_patches(points[rows], tiles.scale_rows)
-    orders = [order_patch_fps(p, tiles.prefix) for p in norm.points]
+    if pool is None:
+        orders = [order_patch_fps(p, tiles.prefix) for p in norm.points]
+    else:
+        orders = list(pool.map(lambda p: order_patch_fps(p, tiles.prefix, compiled=True), norm.points))
     return NetworkBatch(np.stack([p[o] for p, o in zip(norm.points, orders)]), orders, norm.centres, norm.scales)
+
+
+def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, batch_size: int, pool,
+                 on_batch: Callable[[int, int], None] | None) -> int:
+    """The network over every patch of ``plan``, ``batch_size`` at a time (`prepare_patches` with
+    ``pool``), writing the owned points' outputs into ``candidates``; returns how many rows it wrote."""
+    total, r, filled = len(plan.tiles.patches), model.rate, 0
+    for lo in range(0, total, batch_size):
+        batch = prepare_patches(points, plan.tiles.patches[lo : lo + batch_size], plan, pool=pool)
+        out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
+        # output row j * P + i comes from ordered input i; keep the rows of owned points
+        keep = np.stack([np.tile(plan.owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
+        kept = out[keep]
+        candidates[filled : filled + len(kept)] = kept
+        filled += len(kept)
+        if on_batch is not None:
+            on_batch(min(lo + batch_size, total), total)
+    return filled
 
 
 def upsample_pass(
@@ -280,24 +304,25 @@ def upsample_pass(
     """
     t0 = time.perf_counter()
     plan = tile_pass(points, model, tiling=tiling, start=start)
-    tiles, owned, tiling = plan.tiles, plan.owned, plan.tiling
+    tiles, tiling = plan.tiles, plan.tiling
     if tiling == "cells":
         batch_size = cell_batch_size(batch_size, model)
     t_tiled = time.perf_counter()
     total = len(tiles.patches)
     r = model.rate
     candidates = np.empty((r * len(points), 3), np.float64)
-    filled = 0
-    for lo in range(0, total, batch_size):
-        batch = prepare_patches(points, tiles.patches[lo : lo + batch_size], plan)
-        out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
-        # output row j * P + i comes from ordered input i; keep the rows of owned points
-        keep = np.stack([np.tile(owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
-        kept = out[keep]
-        candidates[filled : filled + len(kept)] = kept
-        filled += len(kept)
-        if on_batch is not None:
-            on_batch(min(lo + batch_size, total), total)
+    # where the refinement loads the compiled kernels anyway, the patches of a batch are FPS-ordered on
+    # every core (1.2 ms each for a 1,024-point cell patch on one): onnxruntime waits for them
+    pool = None
+    if len(candidates) >= defaults.KERNEL_MIN_POINTS and kernels_available():
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="puup-fps")
+    try:
+        filled = _run_patches(points, model, plan, candidates, batch_size, pool, on_batch)
+    finally:
+        if pool is not None:
+            pool.shutdown()
     if filled != len(candidates):  # every point is owned once, so this is a bug, not bad input
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()

@@ -205,7 +205,7 @@ def assign_owners(tiling: Tiling, n: int) -> np.ndarray:
     return owned.reshape(s, p)
 
 
-def order_patch_fps(patch: np.ndarray, prefix: int | None = None) -> np.ndarray:
+def order_patch_fps(patch: np.ndarray, prefix: int | None = None, *, compiled: bool = False) -> np.ndarray:
     """FPS order of one normalised patch (P, 3) float32, from index 0: (P,) int64, a
     permutation of the patch's rows.
 
@@ -214,9 +214,10 @@ def order_patch_fps(patch: np.ndarray, prefix: int | None = None) -> np.ndarray:
     are appended in index order, so every prefix is still an FPS set and no row is lost.
     prefix: order only the first ``prefix`` rows by FPS (the network's centroid sets are
     prefixes of at most P / 2 rows; exact FPS is O(P x prefix)) and append the others in
-    index order; None: all P.
+    index order; None: all P. compiled: `sample_farthest_points`'s (the same order).
     """
-    idx = sample_farthest_points(patch, len(patch) if prefix is None else min(prefix, len(patch)), start=0, exact=True)
+    idx = sample_farthest_points(patch, len(patch) if prefix is None else min(prefix, len(patch)), start=0, exact=True,
+                                 compiled=compiled)
     _, first = np.unique(idx, return_index=True)
     if len(first) == len(patch):
         return idx

@@ -33,6 +33,29 @@ def test_exact_fps_matches_naive(n, k, start):
     assert_close(sample_farthest_points(pts, k, start=start, exact=True), sample_farthest_points_naive(pts, k, start=start))
 
 
+@pytest.mark.parametrize("n,k,start", [(10, 4, 0), (200, 50, 7), (1000, 1000, 3)])
+def test_compiled_fps_matches_naive(n, k, start):
+    pts = cloud(n, 1)
+    assert_close(sample_farthest_points(pts, k, start=start, exact=True, compiled=True), sample_farthest_points_naive(pts, k, start=start))
+
+
+def test_compiled_fps_picks_what_fpsample_picks_ties_and_duplicates_included():
+    import fpsample
+
+    from puup import kernels
+
+    rng = np.random.default_rng(5)
+    for t in range(60):
+        if t % 2:  # duplicates, some on a coarse grid: exact ties, and zero distances once only twins are left
+            base = rng.normal(size=(int(rng.integers(5, 300)), 3))
+            p = (np.round(base, 1) if t % 4 == 1 else base)[rng.integers(0, len(base), 1024)].astype(np.float32)
+        else:
+            p = rng.normal(size=(1024, 3)).astype(np.float32)
+        assert np.array_equal(kernels.farthest_point_order(p, 512, 0), fpsample.fps_sampling(p, 512, start_idx=0).astype(np.int64))
+    with pytest.raises(ValueError, match=r"1 <= k <= N and 0 <= start < N expected, got \(10, 3\), k=11, start=0"):
+        kernels.farthest_point_order(np.zeros((10, 3), np.float32), 11)
+
+
 def test_exact_fps_prefix_is_fps_set():
     pts = cloud(500, 2)
     full = sample_farthest_points(pts, 500, exact=True)

@@ -389,6 +389,11 @@ def test_tile_pass_owns_every_point_once_and_prepare_patches_is_undone_by_denorm
     assert (owners == 1).all()
     batch = prepare_patches(points, tiles.tiles.patches[:3], tiles)
     assert batch.points.shape == (3, width, 3) and batch.points.dtype == np.float32
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:  # the compiled FPS on threads: the same batch
+        threaded = prepare_patches(points, tiles.tiles.patches[:3], tiles, pool=pool)
+    assert np.array_equal(threaded.points, batch.points) and all(map(np.array_equal, threaded.orders, batch.orders))
     back = denormalise_patches(batch.points, batch.centres, batch.scales)
     want = np.stack([points[rows][order] for rows, order in zip(tiles.tiles.patches[:3], batch.orders)])
     np.testing.assert_allclose(back, want, atol=1e-5)

@@ -36,6 +36,34 @@ def test_set_abstraction_runs_its_first_layer_per_point_as_the_grouped_form_does
         torch.testing.assert_close(fast, model(x), rtol=0, atol=1e-5)  # measured 1.2e-7 on the bundled weights
 
 
+@pytest.mark.parametrize("change", [{}, {"nsample": (16, 32, 8, 16)}, {"level_divisors": (2, 4, 8, 16)}, {"aggregation": "last"}])
+def test_features_from_one_distance_matrix_equal_each_levels_own_queries(change):
+    import dataclasses
+
+    from training.network import _pointwise
+    from training.ops import three_interpolate
+
+    torch.manual_seed(1)
+    model = PUNet(dataclasses.replace(FAST.network, **change)).eval()
+    x = torch.randn(2, 256, 3)
+    x = x / x.norm(dim=2).max()
+    with torch.no_grad():
+        got = model.features(x)
+        level_xyz, features, want = x, None, []
+        for i, level in enumerate(model.levels):
+            level_xyz, features = level(level_xyz, features)  # its own ball query
+            if model.config.aggregation == "last":
+                if i == len(model.levels) - 1:
+                    want.append(torch.relu(three_interpolate(x, level_xyz, _pointwise(model.reducers[0], features))))
+            elif i == 0:
+                want.append(features)
+            else:
+                want.append(torch.relu(three_interpolate(x, level_xyz, _pointwise(model.reducers[i - 1], features))))
+    assert len(got) == len(want) == (1 if change.get("aggregation") == "last" else 4)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=0, atol=1e-6 * float(w.abs().max()))
+
+
 @pytest.mark.parametrize("rate", [2, 4])
 def test_output_shape(rate):
     cfg = NetworkConfig(**{**tiny_network_config().to_dict(), "rate": rate})

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from training.config import NetworkConfig
-from training.ops import ball_query, gather_points, group_points, three_interpolate
+from training.ops import ball_query, gather_points, group_points, nearest_k, square_distance, three_interpolate, within_radius
 
 # Smallest patch extent the xyz channel is divided by (a patch of coincident points).
 MIN_EXTENT = 1e-6
@@ -52,6 +52,17 @@ def _pointwise(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return layer(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], -1)
 
 
+def _block(d2: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
+    """The distances ``d2 (B, N, N)`` from the first N // rows points to the first N // cols
+    (a divisor of 1: the whole axis, no slice)."""
+    n = d2.shape[1]
+    if rows > 1:
+        d2 = d2[:, : n // rows]
+    if cols > 1:
+        d2 = d2[:, :, : n // cols]
+    return d2
+
+
 class SetAbstraction(nn.Module):
     """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool.
 
@@ -67,8 +78,10 @@ class SetAbstraction(nn.Module):
         self.nsample = nsample
         self.mlp = _mlp([in_channels + 3, *widths])
 
-    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None, idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """xyz: (B, N, 3), features: (B, N, C) or None -> (B, S, 3) centroids, (B, S, C') features.
+        idx: the (B, S, nsample) ball query of the centroids in xyz when the caller has it
+        (PUNet.features, from one distance matrix for every level); None: computed here.
 
         The MLP's first layer on a grouped row ``[x_j - c, f_j]`` is ``W_f f_j + b + W_xyz (x_j - c)``.
         Its feature part runs once per point (N rows) and the groups gather it, instead of
@@ -81,9 +94,10 @@ class SetAbstraction(nn.Module):
         0.0005-0.0011 against 0.00016, patch radius 1). The first level has no features: grouped.
         """
         if features is None:
-            return self.forward_grouped(xyz, features)
+            return self.forward_grouped(xyz, features, idx)
         centroids = xyz[:, : xyz.shape[1] // self.divisor]
-        idx = ball_query(xyz, centroids, self.radius, self.nsample)
+        if idx is None:
+            idx = ball_query(xyz, centroids, self.radius, self.nsample)
         first = self.mlp[0]
         # (B, N, W): W_f f_j + b, through the whole weight (zeros in the xyz columns): a slice of it would be
         # folded into a new constant by the exporter, and the file would lose `levels.N.mlp.0.weight`
@@ -95,10 +109,12 @@ class SetAbstraction(nn.Module):
         grouped = torch.addmm(gathered.reshape(-1, gathered.shape[-1]), offsets.reshape(-1, 3), first.weight[:, :3].transpose(0, 1))
         return centroids, _pointwise(self.mlp[1:], grouped.reshape(gathered.shape)).amax(dim=2)
 
-    def forward_grouped(self, xyz: torch.Tensor, features: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_grouped(self, xyz: torch.Tensor, features: torch.Tensor | None,
+                        idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Reference for `forward`: group ``[x_j - c, f_j]`` first, then the whole MLP on every row."""
         centroids = xyz[:, : xyz.shape[1] // self.divisor]
-        idx = ball_query(xyz, centroids, self.radius, self.nsample)
+        if idx is None:
+            idx = ball_query(xyz, centroids, self.radius, self.nsample)
         grouped = group_points(xyz, features, centroids, idx)
         return centroids, _pointwise(self.mlp, grouped).amax(dim=2)
 
@@ -180,21 +196,46 @@ class PUNet(nn.Module):
         """The per-point features the expansion concatenates (without xyz), each (B, N, C_i)."""
         if self.config.backbone == "pointnet":
             return self.pointnet(xyz)
+        # Every level's points are a prefix of the patch (the input is in FPS order), so every
+        # ball query and 3-NN interpolation reads a block of one (B, N, N) distance matrix,
+        # computed once instead of seven times, and levels that group the same points (the
+        # first two: all N, around N and N / 2 centroids) share one top-k. The same function
+        # as per-level queries (`SetAbstraction.forward` computes its own without ``idx``);
+        # OpenVINO runs a 1,024-point patch 1.13x (f32) and 1.16x (mixed bf16) faster,
+        # onnxruntime as fast as before.
+        d2 = square_distance(xyz, xyz)
         level_xyz, features = xyz, None
         aggregated = []
         last = len(self.levels) - 1
+        searched = 1  # the points a level groups: the first N // searched of the patch
+        nearest: dict[int, tuple] = {}  # searched -> (centroid divisor, k, distances, indices) of one top-k
         for i, level in enumerate(self.levels):
-            level_xyz, features = level(level_xyz, features)
+            kept = searched * level.divisor  # its centroids: the first N // kept
+            have = nearest.get(searched)
+            if have is None or have[0] > kept or have[1] < level.nsample:
+                have = (kept, level.nsample, *nearest_k(_block(d2, kept, searched), level.nsample))
+                nearest[searched] = have
+            dist, idx = have[2], have[3]
+            if have[0] != kept or have[1] != level.nsample:
+                rows = xyz.shape[1] // kept
+                dist, idx = dist[:, :rows, : level.nsample], idx[:, :rows, : level.nsample]
+            level_xyz, features = level(level_xyz, features, within_radius(dist, idx, level.radius))
+            searched = kept
             if self.config.aggregation == "last":
                 if i == last:
                     reduced = _pointwise(self.reducers[0], features)
-                    aggregated.append(reduced if i == 0 else torch.relu(three_interpolate(xyz, level_xyz, reduced)))
+                    aggregated.append(reduced if i == 0 else torch.relu(self._interpolate(xyz, level_xyz, reduced, d2, kept)))
             elif i == 0:
                 aggregated.append(features)
             else:
                 reduced = _pointwise(self.reducers[i - 1], features)
-                aggregated.append(torch.relu(three_interpolate(xyz, level_xyz, reduced)))
+                aggregated.append(torch.relu(self._interpolate(xyz, level_xyz, reduced, d2, kept)))
         return aggregated
+
+    @staticmethod
+    def _interpolate(xyz: torch.Tensor, level_xyz: torch.Tensor, features: torch.Tensor, d2: torch.Tensor, kept: int) -> torch.Tensor:
+        """`three_interpolate` of a level's features (its points: the first N // kept) to all N."""
+        return three_interpolate(xyz, level_xyz, features, _block(d2, 1, kept))
 
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
         """xyz: (B, N, 3) FPS-ordered unit-sphere patches -> (B, r * N, 3)."""

@@ -54,9 +54,21 @@ def ball_query(xyz: torch.Tensor, centroids: torch.Tensor, radius: float, k: int
     the first point found; here the first is the nearest, so a centroid that is itself
     a point of xyz always groups at least itself).
     """
-    d = square_distance(centroids, xyz)
-    dist, idx = torch.topk(d, k, dim=-1, largest=False, sorted=True)
-    return torch.where(dist > radius * radius, idx[..., :1], idx)
+    return within_radius(*nearest_k(square_distance(centroids, xyz), k), radius)
+
+
+def nearest_k(d2: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k smallest of squared distances ``d2 (B, S, N)`` along the last axis, nearest
+    first: ``(B, S, k)`` float32 distances and int64 indices (`ball_query`'s first half).
+    The first k' columns are the k' nearest, so one call serves every level that groups
+    the same rows of ``d2`` with k' <= k neighbours (PUNet.features)."""
+    return torch.topk(d2, k, dim=-1, largest=False, sorted=True)
+
+
+def within_radius(d2: torch.Tensor, idx: torch.Tensor, radius: float) -> torch.Tensor:
+    """`ball_query`'s second half: of the sorted neighbours ``idx`` at squared distances
+    ``d2`` (`nearest_k`), those farther than ``radius`` replaced by the nearest."""
+    return torch.where(d2 > radius * radius, idx[..., :1], idx)
 
 
 def ball_query_naive(xyz: torch.Tensor, centroids: torch.Tensor, radius: float, k: int) -> torch.Tensor:
@@ -84,14 +96,17 @@ def group_points(xyz: torch.Tensor, features: torch.Tensor | None, centroids: to
     return torch.cat([grouped, gather_points(features, idx)], dim=-1)
 
 
-def three_interpolate(dst: torch.Tensor, src: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+def three_interpolate(dst: torch.Tensor, src: torch.Tensor, features: torch.Tensor, d2: torch.Tensor | None = None) -> torch.Tensor:
     """Inverse-distance interpolation from the 3 nearest source points.
 
     dst: (B, N, 3) where to interpolate, src: (B, S, 3) with S >= 3, features: (B, S, C).
     Weights are 1 / Euclidean distance (clamped at MIN_INTERP_DISTANCE), normalised to
-    sum to 1. Returns (B, N, C) float32.
+    sum to 1. d2: ``square_distance(dst, src)`` when the caller has it (None: computed
+    here). Returns (B, N, C) float32.
     """
-    d2, idx = torch.topk(square_distance(dst, src), 3, dim=-1, largest=False, sorted=True)
+    if d2 is None:
+        d2 = square_distance(dst, src)
+    d2, idx = nearest_k(d2, 3)
     w = 1.0 / torch.sqrt(d2).clamp_min(MIN_INTERP_DISTANCE)
     w = w / w.sum(-1, keepdim=True)
     return (gather_points(features, idx) * w.unsqueeze(-1)).sum(2)

@@ -197,6 +197,9 @@ def nearest_among(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, id
     nearest input's distance) that holds for nearly every point, and the next step needs no
     k-d tree query of its own. Ties between equally near points may pick another of them than
     the tree would."""
+    if moved.shape != queries.shape or moved.ndim != 2 or idx.shape != dist.shape or idx.shape[:1] != moved.shape[:1]:
+        raise ValueError(f"moved and queries (M, 3), idx and dist (M, k) expected, got {moved.shape}, {queries.shape}, "
+                         f"{idx.shape}, {dist.shape}")
     nb = points[idx] - moved[:, None, :]
     d2 = np.einsum("mkc,mkc->mk", nb, nb)
     col = np.argmin(d2, axis=1)

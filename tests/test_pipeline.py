@@ -400,3 +400,21 @@ def test_tile_pass_owns_every_point_once_and_prepare_patches_is_undone_by_denorm
     scale_rows = model.patch_size if tiling == "cells" else width  # the rows that set each patch's scale
     first = [np.linalg.norm(batch.points[b][np.argsort(o)][:scale_rows], axis=1).max() for b, o in enumerate(batch.orders)]
     np.testing.assert_allclose(first, 1.0, atol=1e-6)
+
+
+def test_large_passes_order_their_patches_on_threads_with_the_compiled_fps_to_the_same_candidates(monkeypatch):
+    from puup import kernels, pipeline
+    from puup.model import default_model_path
+
+    model = Model(default_model_path())
+    p = np.random.default_rng(3).normal(size=(9000, 3))
+    points = p / np.linalg.norm(p, axis=1, keepdims=True) * [2.0, 1.0, 0.5]
+    calls = []
+    real = kernels.farthest_point_order
+    monkeypatch.setattr(kernels, "farthest_point_order", lambda *a: calls.append(len(a[0])) or real(*a))
+    plain, _ = pipeline.upsample_pass(points, model, 36000, refine=False)  # 36,000 candidates: under the threshold
+    assert calls == []
+    monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", 30000)
+    threaded, stats = pipeline.upsample_pass(points, model, 36000, refine=False)
+    assert stats.tiling == "cells" and len(calls) == stats.patches and set(calls) == {defaults.CELL_PATCH_POINTS}
+    assert np.array_equal(threaded, plain)

@@ -475,6 +475,9 @@ def test_nearest_among_is_the_nearest_point_or_says_it_is_unsure(form):
     assert 0.5 < sure.mean() < 1.0  # moves this large leave some unsure
     assert np.array_equal(found, R.nearest_among(moved, queries, points, idx, dist))  # both forms, to the index
     assert np.array_equal(fn(queries, queries, points, idx, dist), idx[:, 0])  # no move: the query's nearest
+    with pytest.raises(ValueError, match=r"moved and queries \(M, 3\), idx and dist \(M, k\) expected, got \(4000, 3\), "
+                                         r"\(3999, 3\), \(4000, 10\), \(4000, 10\)"):
+        fn(moved, queries[:-1], points, idx, dist)
 
 
 def test_projection_reports_the_exact_nearest_input_of_each_result(refine_form):

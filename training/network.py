@@ -199,7 +199,7 @@ class PUNet(nn.Module):
         # Every level's points are a prefix of the patch (the input is in FPS order), so every
         # ball query and 3-NN interpolation reads a block of one (B, N, N) distance matrix,
         # computed once instead of seven times, and levels that group the same points (the
-        # first two: all N, around N and N / 2 centroids) share one top-k. The same function
+        # first two group all N, around N and N / 2 centroids) share one top-k. The same function
         # as per-level queries (`SetAbstraction.forward` computes its own without ``idx``);
         # OpenVINO runs a 1,024-point patch 1.13x (f32) and 1.16x (mixed bf16) faster,
         # onnxruntime as fast as before.

@@ -16,8 +16,8 @@ from puup.checks import check_points
 from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
-from puup.refine import (NoiseEstimate, denoise_neighbours, denoise_points, estimate_noise, is_noisy, kernels_available,
-                         noisy_denoise_neighbours, refine_candidates)
+from puup.refine import (NoiseEstimate, denoise_neighbours, denoise_points, estimate_noise, is_noisy, noisy_denoise_neighbours,
+                         refine_candidates, use_kernels)
 from puup.tiling import CellTiling, Tiling, assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -314,7 +314,7 @@ def upsample_pass(
     # where the refinement loads the compiled kernels anyway, the patches of a batch are FPS-ordered on
     # every core (1.2 ms each for a 1,024-point cell patch on one): onnxruntime waits for them
     pool = None
-    if len(candidates) >= defaults.KERNEL_MIN_POINTS and kernels_available():
+    if use_kernels(len(candidates)):
         from concurrent.futures import ThreadPoolExecutor
 
         pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="puup-fps")

@@ -109,7 +109,7 @@ def _project_rows(q: np.ndarray, points: np.ndarray, idx: np.ndarray, d: np.ndar
     """The quadric projection of queries q (M, 3) onto their neighbours ``points[idx]`` (idx, d: (M, k)):
     `kernels.project_onto_quadrics` when ``compiled``, else `_quadric_projection` (the same arithmetic
     in numpy: 2e-15 apart on 200,000 network outputs). Callers set ``compiled`` once per call from its total size
-    (`_use_kernels`), so a result never depends on the chunking."""
+    (`use_kernels`), so a result never depends on the chunking."""
     if compiled:
         from puup import kernels
 
@@ -118,10 +118,11 @@ def _project_rows(q: np.ndarray, points: np.ndarray, idx: np.ndarray, d: np.ndar
     return _quadric_projection(q, points[idx], d, max_move, max_residual, move_limit=move_limit, residual_limit=residual_limit)
 
 
-def _use_kernels(n: int) -> bool:
+def use_kernels(n: int) -> bool:
     """Whether a refinement step over ``n`` points runs the compiled kernels (`puup.kernels`): from
     defaults.KERNEL_MIN_POINTS, where their speed pays for loading numba into the process, and
-    where numba loads (`kernels_available`)."""
+    where numba loads (`kernels_available`). The pipeline asks it too, with a pass's candidate
+    count, before ordering that pass's patches with the compiled FPS."""
     return n >= defaults.KERNEL_MIN_POINTS and kernels_available()
 
 
@@ -294,7 +295,7 @@ def project_to_surface(
     out = _result_array(out, queries)
     _check_given(nearest, (len(queries),), "nearest", "i")
     tree = _input_tree(points, tree)
-    compiled = _use_kernels(len(queries))
+    compiled = use_kernels(len(queries))
 
     def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
@@ -425,14 +426,14 @@ def spread_points(
     out = np.asarray(queries, np.float64)
     owned = overwrite or out is not queries  # whether out may be written once it has been read
     spare = None  # an array of ours that the next iteration may write
-    compiled = _use_kernels(len(out))
+    compiled = use_kernels(len(out))
     if compiled:
         from puup import kernels
     _check_given(radii, (len(points),), "radii", "f")
     _check_given(nearest, (len(out),), "nearest", "i")
     target = _local_spacing(out, points, _input_tree(points, tree), rate=rate, spacing=spacing, k=density_k, chunk=chunk,
                             workers=workers, radii=radii, nearest=nearest)
-    idx = np.empty((len(out), k), np.int32 if len(out) < 2**31 else np.int64)  # 96 MB, not 192, at 4M points
+    idx = _index_array(len(out), len(out), k)  # 96 MB, not 192, at 4M points
     for it in range(iters):
         new = spare if spare is not None else np.empty_like(out)
         # the new points, for their own neighbours; sliding-midpoint splits build in 0.8 s instead of 1.3 s at 4M
@@ -516,22 +517,21 @@ def clamp_to_inputs(queries: np.ndarray, points: np.ndarray, *, k: int = default
             around[lo : lo + chunk] = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)[1][:, 1:]
 
         _run_in_chunks(around_chunk, len(points), chunk, workers)
-    compiled = _use_kernels(len(queries))
+    compiled = use_kernels(len(queries))
     if compiled:
         from puup import kernels
-    given = nearest
 
     def clamp_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
-        nearest = tree.query(q, k=1, workers=1)[1] if given is None else given[lo : lo + chunk]
+        near = tree.query(q, k=1, workers=1)[1] if nearest is None else nearest[lo : lo + chunk]
         if compiled:
-            out[lo : lo + chunk] = kernels.clamp_offsets(q, points, nearest, around)
+            out[lo : lo + chunk] = kernels.clamp_offsets(q, points, near, around)
             return
-        base = points[nearest]
+        base = points[near]
         offset = q - base
         dist = np.linalg.norm(offset, axis=1)
         u = offset / np.maximum(dist, defaults.MIN_PATCH_RADIUS)[:, None]
-        reach = np.einsum("mkc,mc->mk", points[around[nearest]] - base[:, None], u).max(axis=1)
+        reach = np.einsum("mkc,mc->mk", points[around[near]] - base[:, None], u).max(axis=1)
         limit = np.clip(reach, 0.0, None)
         scale = np.where(dist > limit, limit / np.maximum(dist, defaults.MIN_PATCH_RADIUS), 1.0)
         out[lo : lo + chunk] = base + offset * scale[:, None]
@@ -633,7 +633,7 @@ def _fit_offsets(queries: np.ndarray, points: np.ndarray, tree, k: int) -> tuple
     """For queries that are rows of points: distance (M,) of each to the quadric fitted to its
     k nearest other points, and its nearest-neighbour distance (M,)."""
     d, i = tree.query(queries, k=k + 1, workers=1)
-    fitted = _project_rows(queries, points, i[:, 1:], d[:, 1:], _use_kernels(len(queries)), move_limit=np.inf,
+    fitted = _project_rows(queries, points, i[:, 1:], d[:, 1:], use_kernels(len(queries)), move_limit=np.inf,
                            residual_limit=np.inf)
     return np.linalg.norm(fitted - queries, axis=1), d[:, 1]
 
@@ -657,7 +657,7 @@ def _move_coherence(points: np.ndarray, rows: np.ndarray, tree, k: int, neighbou
     near = tree.query(points[rows], k=neighbours + 1, workers=1)[1][:, 1:]  # (S, neighbours)
     needed, where = np.unique(np.concatenate([rows, near.ravel()]), return_inverse=True)
     d, i = tree.query(points[needed], k=k + 1, workers=1)
-    moved = _project_rows(points[needed], points, i[:, 1:], d[:, 1:], _use_kernels(len(needed)), move_limit=np.inf,
+    moved = _project_rows(points[needed], points, i[:, 1:], d[:, 1:], use_kernels(len(needed)), move_limit=np.inf,
                           residual_limit=np.inf) - points[needed]
     length = np.linalg.norm(moved, axis=1, keepdims=True)
     unit = np.divide(moved, length, out=np.zeros_like(moved), where=length > 0)
@@ -786,7 +786,7 @@ def denoise_points(
 
     tree = cKDTree(points)
     out = np.empty(points.shape, np.float64)
-    compiled = _use_kernels(len(points))
+    compiled = use_kernels(len(points))
 
     def denoise_chunk(lo: int) -> None:
         q = points[lo : lo + chunk]

@@ -305,7 +305,8 @@ def clamp_offsets(queries: np.ndarray, points: np.ndarray, nearest: np.ndarray, 
     most ``max(0, max_j (points[around[p, j]] - p) . u)`` of its distance from p. Returns
     (M, 3) float64."""
     q = np.ascontiguousarray(queries, np.float64)
-    points, nearest, around = np.ascontiguousarray(points, np.float64), np.ascontiguousarray(nearest), np.ascontiguousarray(around)
+    # around may be columns of a wider table (`refine.input_neighbours`): read in place, not copied per chunk
+    points, nearest, around = np.ascontiguousarray(points, np.float64), np.ascontiguousarray(nearest), np.asarray(around)
     if q.ndim != 2 or q.shape[1] != 3 or nearest.shape != (len(q),) or around.ndim != 2 or len(around) != len(points):
         raise ValueError(f"queries (M, 3), nearest (M,), around (N, k) for points (N, 3) expected, got {q.shape}, "
                          f"{nearest.shape}, {around.shape}, {points.shape}")
@@ -344,6 +345,88 @@ def nearest_among(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, id
     out = np.empty(len(moved), np.int64)
     _nearest_among(moved, queries, points, idx, dist, out)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_in_table(q, points, seeds, table, reach, hops, out_d, out_i, sure):  # pragma: no cover - compiled
+    m_count, k = out_d.shape
+    width = table.shape[1]
+    d2s = np.empty(width)
+    for m in range(m_count):
+        s = seeds[m]
+        qx, qy, qz = q[m, 0], q[m, 1], q[m, 2]
+        for hop in range(hops + 1):
+            best, best_d2 = -1, math.inf
+            for j in range(width):
+                p = table[s, j]
+                dx, dy, dz = points[p, 0] - qx, points[p, 1] - qy, points[p, 2] - qz
+                d2 = dx * dx + dy * dy + dz * dz
+                d2s[j] = d2
+                if d2 < best_d2:
+                    best, best_d2 = p, d2
+            if best == s or hop == hops:
+                break
+            dx, dy, dz = points[s, 0] - qx, points[s, 1] - qy, points[s, 2] - qz
+            if best_d2 >= dx * dx + dy * dy + dz * dz:
+                break
+            s = best  # a nearer point than the seed: its row holds the query's neighbours more surely
+        n = 0  # the k smallest of d2s, sorted by insertion (equal distances keep the row's order)
+        for j in range(width):
+            d2 = d2s[j]
+            if n == k and d2 >= out_d[m, k - 1]:
+                continue
+            pos = n if n < k else k - 1
+            while pos > 0 and out_d[m, pos - 1] > d2:
+                if pos < k:
+                    out_d[m, pos] = out_d[m, pos - 1]
+                    out_i[m, pos] = out_i[m, pos - 1]
+                pos -= 1
+            out_d[m, pos] = d2
+            out_i[m, pos] = table[s, j]
+            if n < k:
+                n += 1
+        for j in range(k):
+            out_d[m, j] = math.sqrt(out_d[m, j])
+        dx, dy, dz = points[s, 0] - qx, points[s, 1] - qy, points[s, 2] - qz
+        sure[m] = math.sqrt(dx * dx + dy * dy + dz * dz) + out_d[m, k - 1] < reach[s] * _SURE
+
+
+def nearest_in_table(queries: np.ndarray, points: np.ndarray, seeds: np.ndarray, table: np.ndarray, reach: np.ndarray,
+                     k: int, *, hops: int = defaults.TABLE_HOPS, table_checked: bool = False,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``k`` nearest ``points`` of each query, found in a table of the points' own neighbours
+    instead of a k-d tree, where that is certain.
+
+    queries (M, 3) float64; seeds (M,) integer: an input point near each query (where it came
+    from); table (N, w) integer: row p holds the w nearest points of point p, itself included
+    (a k-d tree query of the points against themselves, k = w); reach (N,) float64: the
+    distance of the last of them. From its seed a query moves to the nearest point of the
+    seed's row while that is nearer than the seed (at most ``hops`` times), and takes the k
+    nearest of the last row. Every point nearer to seed s than reach[s] is in s's row, so when
+    ``|q - s| + d_k < reach[s]`` (by defaults.NEAREST_MARGIN) those k are the k nearest of all.
+    Returns dist (M, k) float64 sorted, idx (M, k) int64, and sure (M,) bool; where sure is
+    False the k are only the row's nearest (the caller asks the tree). The distances are the
+    k-d tree's to the bit (the same sums, in the same order); equally distant points may come
+    in another order than the tree's. table_checked: the caller made the table from a k-d tree
+    of ``points`` (`refine.neighbour_table`) and calls this once per chunk of queries, so the
+    table's N x w indices are not bounds-checked on every call (the seeds always are).
+    """
+    q = np.ascontiguousarray(queries, np.float64)
+    points, reach = np.ascontiguousarray(points, np.float64), np.ascontiguousarray(reach, np.float64)
+    seeds, table = np.ascontiguousarray(seeds), np.ascontiguousarray(table)
+    if (q.ndim != 2 or q.shape[1] != 3 or seeds.shape != (len(q),) or table.ndim != 2 or len(table) != len(points)
+            or reach.shape != (len(points),) or not 1 <= k <= table.shape[1]):
+        raise ValueError(f"queries (M, 3), seeds (M,), table (N, w >= k), reach (N,) for points (N, 3) and k >= 1 expected, "
+                         f"got {q.shape}, {seeds.shape}, {table.shape}, {reach.shape}, {points.shape}, k={k}")
+    _check_indices(seeds, len(points), "seeds")
+    if not table_checked:
+        _check_indices(table, len(points), "table")
+    dist = np.empty((len(q), k), np.float64)
+    idx = np.empty((len(q), k), np.int64)
+    sure = np.empty(len(q), np.bool_)
+    if len(q):
+        _nearest_in_table(q, points, seeds, table, reach, int(hops), dist, idx, sure)
+    return dist, idx, sure
 
 
 @numba.njit(cache=True, nogil=True)

@@ -410,8 +410,15 @@ class _OnnxruntimeSession:
     def run(self, patches: np.ndarray) -> np.ndarray:
         return self.thread.submit(self._run, patches).result()
 
-    def _run(self, patches: np.ndarray) -> np.ndarray:
-        return self.session.run(None, {self.input_name: patches})[0]
+    def _run(self, patches: np.ndarray, options=None) -> np.ndarray:
+        return self.session.run(None, {self.input_name: patches}, options)[0]
+
+    def release_memory(self, patch: np.ndarray) -> None:
+        """Run ``patch`` once asking the arena to shrink: it keeps the largest working set any run
+        has needed (~100 MB for two cell patches) until a run asks it to give that back."""
+        options = import_onnxruntime().RunOptions()
+        options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+        self.thread.submit(self._run, patch, options).result()
 
 
 class _OpenvinoSession:
@@ -476,6 +483,9 @@ class _OpenvinoSession:
         self.request = requests[0]
         if bf16:
             self.parts = list(zip(requests, split.sources))
+
+    def release_memory(self, patch: np.ndarray) -> None:
+        """Nothing to do: OpenVINO's CPU plugin keeps no arena of onnxruntime's kind."""
 
     def run(self, patches: np.ndarray) -> np.ndarray:
         if self.parts is None:
@@ -612,6 +622,12 @@ class Model:
     def wide(self) -> bool:
         """Whether this model (file and engine) takes patches wider than patch_size."""
         return self.max_patch_points > self.patch_size
+
+    def release_memory(self) -> None:
+        """Give back the working memory the engine kept from its runs (the pipeline calls it after
+        a pass's last batch): onnxruntime's arena held 106 MiB after two-patch batches of cell
+        patches and 11 MiB after this, which runs `probe_patch` once (a few ms)."""
+        self.session.release_memory(probe_patch(self.patch_size))
 
     def run(self, patches: np.ndarray) -> np.ndarray:
         """patches: (B, P, 3) float32 -> (B, rate * P, 3) float32. P is patch_size, or for a

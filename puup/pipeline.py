@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -17,7 +18,7 @@ from puup.errors import InputError
 from puup.geometry import denormalise_patches, normalise_patches
 from puup.model import Model
 from puup.refine import (NoiseEstimate, denoise_neighbours, denoise_points, estimate_noise, is_noisy, noisy_denoise_neighbours,
-                         refine_candidates, use_kernels)
+                         prepare_refinement, refine_candidates, use_kernels)
 from puup.tiling import CellTiling, Tiling, assign_owners, extract_cells, extract_patches, merge_patches, order_patch_fps
 
 # Slack when deciding how many x`rate` passes a requested rate needs (4**2 = 16 exactly).
@@ -258,18 +259,51 @@ def prepare_patches(points: np.ndarray, rows: np.ndarray, tiles: PassTiles, *, p
     return NetworkBatch(np.stack([p[o] for p, o in zip(norm.points, orders)]), orders, norm.centres, norm.scales)
 
 
-def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, batch_size: int, pool,
-                 on_batch: Callable[[int, int], None] | None) -> int:
+class _Done(NamedTuple):
+    """A result already computed, read like a future's."""
+
+    value: object
+
+    def result(self):
+        return self.value
+
+
+def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, sources: np.ndarray,
+                 batch_size: int, pool, on_batch: Callable[[int, int], None] | None) -> int:
     """The network over every patch of ``plan``, ``batch_size`` at a time (`prepare_patches` with
-    ``pool``), writing the owned points' outputs into ``candidates``; returns how many rows it wrote."""
+    ``pool``), writing the owned points' outputs into ``candidates`` and the index of the point each
+    came from into ``sources``; returns how many rows it wrote. With a pool, the next batch is
+    prepared on a thread of its own while the model runs this one: onnxruntime's two threads leave
+    a core idle often enough that 600 cell patches took 21.5-22.2 s instead of 22.4-24.4 s."""
+    ahead = None if pool is None else ThreadPoolExecutor(1, thread_name_prefix="puup-prepare")
+    try:
+        return _run_batches(points, model, plan, candidates, sources, batch_size, pool, ahead, on_batch)
+    finally:
+        if ahead is not None:
+            ahead.shutdown(cancel_futures=True)
+
+
+def _run_batches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, sources: np.ndarray,
+                 batch_size: int, pool, ahead, on_batch: Callable[[int, int], None] | None) -> int:
+    """`_run_patches`'s loop; ahead: None, or an executor that prepares the next batch meanwhile."""
     total, r, filled = len(plan.tiles.patches), model.rate, 0
+
+    def prepared(lo: int):
+        rows = plan.tiles.patches[lo : lo + batch_size]
+        if ahead is None:
+            return _Done((rows, prepare_patches(points, rows, plan, pool=pool)))
+        return ahead.submit(lambda: (rows, prepare_patches(points, rows, plan, pool=pool)))
+
+    pending = prepared(0) if total else None
     for lo in range(0, total, batch_size):
-        batch = prepare_patches(points, plan.tiles.patches[lo : lo + batch_size], plan, pool=pool)
+        rows, batch = pending.result()
+        pending = prepared(lo + batch_size) if lo + batch_size < total else None
         out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
         # output row j * P + i comes from ordered input i; keep the rows of owned points
         keep = np.stack([np.tile(plan.owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
         kept = out[keep]
         candidates[filled : filled + len(kept)] = kept
+        sources[filled : filled + len(kept)] = np.stack([np.tile(rows[k][o], r) for k, o in enumerate(batch.orders)])[keep]
         filled += len(kept)
         if on_batch is not None:
             on_batch(min(lo + batch_size, total), total)
@@ -303,6 +337,25 @@ def upsample_pass(
     after each batch of patches (progress bars).
     """
     t0 = time.perf_counter()
+    r = model.rate
+    # what the refinement reads of the input alone, prepared while the tiling and the network run
+    # (onnxruntime's two threads leave a core idle often enough to take most of it)
+    background = ThreadPoolExecutor(1, thread_name_prefix="puup-refine") if refine and use_kernels(r * len(points)) else None
+    # in a list that the refinement empties, so that the future does not keep the 150 MB for the merge after it
+    prepared = None if background is None else background.submit(
+        lambda: [prepare_refinement(points, count=r * len(points), spread=spread)])
+    try:
+        return _upsample_pass(points, model, n_out, batch_size=batch_size, start=start, refine=refine, spread=spread,
+                              on_batch=on_batch, tiling=tiling, prepared=prepared, t0=t0)
+    finally:
+        if background is not None:
+            background.shutdown(cancel_futures=True)
+
+
+def _upsample_pass(points: np.ndarray, model: Model, n_out: int, *, batch_size: int, start: int, refine: bool, spread: int,
+                   on_batch: Callable[[int, int], None] | None, tiling: str, prepared, t0: float) -> tuple[np.ndarray, PassStats]:
+    """`upsample_pass` once its background work has started; prepared: None, or the future of a
+    list holding the refinement's `prepare_refinement`."""
     plan = tile_pass(points, model, tiling=tiling, start=start)
     tiles, tiling = plan.tiles, plan.tiling
     if tiling == "cells":
@@ -311,23 +364,27 @@ def upsample_pass(
     total = len(tiles.patches)
     r = model.rate
     candidates = np.empty((r * len(points), 3), np.float64)
+    sources = np.empty(len(candidates), np.int32 if len(points) < 2**31 else np.int64)  # the point each came from
     # where the refinement loads the compiled kernels anyway, the patches of a batch are FPS-ordered on
     # every core (1.2 ms each for a 1,024-point cell patch on one): onnxruntime waits for them
     pool = None
     if use_kernels(len(candidates)):
-        from concurrent.futures import ThreadPoolExecutor
-
         pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="puup-fps")
     try:
-        filled = _run_patches(points, model, plan, candidates, batch_size, pool, on_batch)
+        filled = _run_patches(points, model, plan, candidates, sources, batch_size, pool, on_batch)
     finally:
         if pool is not None:
             pool.shutdown()
+    release = getattr(model, "release_memory", None)  # a Model's; a stand-in that runs patches may have none
+    if release is not None and refine:
+        release()  # the engine's working memory, before the refinement's peak
     if filled != len(candidates):  # every point is owned once, so this is a bug, not bad input
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()
     if refine:
-        candidates = refine_candidates(candidates, points, rate=r, spread=spread, overwrite=True)
+        inputs = None if prepared is None else prepared.result().pop()
+        candidates = refine_candidates(candidates, points, rate=r, spread=spread, overwrite=True, sources=sources, inputs=inputs)
+        del inputs
     t_refined = time.perf_counter()
     merged = candidates if n_out == len(candidates) else merge_patches(candidates, n_out, start=0)
     t_end = time.perf_counter()

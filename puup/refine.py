@@ -224,31 +224,74 @@ def _nearest_after_move(moved: np.ndarray, queries: np.ndarray, points: np.ndarr
     return found
 
 
+def _check_index_values(idx: np.ndarray, n: int, name: str) -> None:
+    """ValueError unless every entry of the integer array ``idx`` indexes ``n`` points."""
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"{name} must index the {n} points, got values in [{idx.min()}, {idx.max()}]")
+
+
+def _check_table(table: NeighbourTable, n: int, k: int) -> None:
+    """ValueError unless ``table`` is a `NeighbourTable` of ``n`` points with rows of at least ``k``
+    valid indices: checked once per step, so its chunks' lookups need not check it again."""
+    idx, reach = table
+    if not (isinstance(idx, np.ndarray) and idx.ndim == 2 and len(idx) == n and idx.shape[1] >= k and idx.dtype.kind == "i"):
+        raise ValueError(f"table.idx must be an integer array of shape ({n}, >= {k}), got "
+                         f"{getattr(idx, 'dtype', type(idx).__name__)} {getattr(idx, 'shape', '')}")
+    _check_given(reach, (n,), "table.reach", "f")
+    _check_index_values(idx, n, "table.idx")
+
+
 def _index_array(n: int, *shape: int) -> np.ndarray:
     """An empty integer array of indices into ``n`` points: int32 where that holds them (half the memory)."""
     return np.empty(shape, np.int32 if n < 2**31 else np.int64)
 
 
-def input_neighbours(points: np.ndarray, tree, *, radius_k: int, around_k: int, chunk: int = defaults.REFINE_CHUNK,
-                     workers: int = -1) -> tuple[np.ndarray | None, np.ndarray]:
+class NeighbourTable(NamedTuple):
+    """Each input point's nearest input points, itself included (`input_neighbours`), for
+    `kernels.nearest_in_table`: ``idx`` (N, w) int32 (int64 past 2^31 points), nearest first;
+    ``reach`` (N,) float64, the distance of the last of each row."""
+
+    idx: np.ndarray
+    reach: np.ndarray
+
+
+class InputNeighbours(NamedTuple):
+    """What `input_neighbours` finds: ``radii`` (N,) or None, ``around`` (N, around_k), ``table``
+    a `NeighbourTable` or None."""
+
+    radii: np.ndarray | None
+    around: np.ndarray
+    table: NeighbourTable | None
+
+
+def input_neighbours(points: np.ndarray, tree, *, radius_k: int, around_k: int, table_k: int = 0,
+                     chunk: int = defaults.REFINE_CHUNK, workers: int = -1) -> InputNeighbours:
     """From one k-d tree query of ``points`` against their own tree, each point's distance to its
-    ``radius_k``-th nearest other point (N,) float64 (None for radius_k 0), and the indices of its
-    ``around_k`` nearest other points (N, around_k) int32 (int64 past 2^31 points), nearest first;
-    the point itself, at distance 0, is not counted. `refine_candidates` queries them once for
-    the spreading's density (`spread_points`'s radii) and the clamp's regions (`clamp_to_inputs`'s
-    around), where each step used to query its own."""
-    k = max(radius_k, around_k)
+    ``radius_k``-th nearest other point (N,) float64 (None for radius_k 0), the indices of its
+    ``around_k`` nearest other points (N, around_k) int32 (int64 past 2^31 points), nearest first
+    (a view of the table's columns 1.. when table_k > around_k), and (table_k > 0) the `NeighbourTable` of its table_k nearest points, itself included (None for
+    table_k 0). For radii and around, the point itself, at distance 0, is not counted. `refine_candidates`
+    queries them once for the spreading's density (`spread_points`'s radii), the clamp's regions
+    (`clamp_to_inputs`'s around) and the projections' table (`project_to_surface`'s table), where each
+    step used to query its own."""
+    k = max(radius_k, around_k, table_k - 1)
     radii = np.empty(len(points), np.float64) if radius_k > 0 else None
-    around = _index_array(len(points), len(points), around_k)
+    table = NeighbourTable(_index_array(len(points), len(points), table_k), np.empty(len(points))) if table_k > 0 else None
+    shared = table_k > around_k  # around is then columns of the table (a view: 32 MB fewer at 1M points)
+    around = table.idx[:, 1 : around_k + 1] if shared else _index_array(len(points), len(points), around_k)
 
     def work(lo: int) -> None:
         d, i = tree.query(points[lo : lo + chunk], k=k + 1, workers=1)
         if radii is not None:
             radii[lo : lo + chunk] = d[:, radius_k]
-        around[lo : lo + chunk] = i[:, 1 : around_k + 1]
+        if table is not None:
+            table.idx[lo : lo + chunk] = i[:, :table_k]
+            table.reach[lo : lo + chunk] = d[:, table_k - 1]
+        if not shared:
+            around[lo : lo + chunk] = i[:, 1 : around_k + 1]
 
     _run_in_chunks(work, len(points), chunk, workers)
-    return radii, around
+    return InputNeighbours(radii, around, table)
 
 
 def project_to_surface(
@@ -263,6 +306,8 @@ def project_to_surface(
     tree=None,
     out: np.ndarray | None = None,
     nearest: np.ndarray | None = None,
+    seeds: np.ndarray | None = None,
+    table: NeighbourTable | None = None,
 ) -> np.ndarray:
     """Move each query point onto a quadric fitted to its ``k`` nearest ``points``.
 
@@ -279,8 +324,14 @@ def project_to_surface(
     reuse (None: one is built). out: an (M, 3) float64 array to write the result into, which
     may be ``queries`` itself (each chunk reads its rows before writing them); None: a new
     one. nearest: an (M,) integer array to fill with the index of each result's nearest point
-    (`nearest_among`, the tree where that is unsure), for a next step that needs it. Returns
-    (M, 3) float64 (``out`` when given); the result does not depend on ``chunk`` or ``workers``.
+    (`nearest_among`, the tree where that is unsure), for a next step that needs it. seeds and
+    table: an (M,) integer array of an input point near each query and the inputs' `NeighbourTable`
+    (`refine_candidates`: the points the network's outputs came from, then each one's nearest input
+    before the spreading); where the compiled kernels run, the k nearest are looked up in the table
+    (`kernels.nearest_in_table`: the tree's distances to the bit) and the tree answers only the
+    queries the table cannot make certain (7 % of the 1M cloud's 4M candidates); None: the tree
+    answers all. Returns (M, 3) float64 (``out`` when given); the result does not depend on
+    ``chunk`` or ``workers``.
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -294,12 +345,28 @@ def project_to_surface(
         raise ValueError(f"chunk must be >= 1, got {chunk!r}")
     out = _result_array(out, queries)
     _check_given(nearest, (len(queries),), "nearest", "i")
+    _check_given(seeds, (len(queries),), "seeds", "i")
+    if (seeds is None) != (table is None):
+        raise ValueError("give both seeds and table, or neither")
+    if table is not None:
+        _check_table(table, len(points), int(k))
+        _check_index_values(seeds, len(points), "seeds")
     tree = _input_tree(points, tree)
     compiled = use_kernels(len(queries))
+    if compiled:
+        from puup import kernels
+    looked_up = compiled and table is not None
 
     def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
-        d, i = tree.query(q, k=int(k), workers=1)
+        if looked_up:
+            d, i, sure = kernels.nearest_in_table(q, points, seeds[lo : lo + chunk], table.idx, table.reach, int(k),
+                                                  table_checked=True)
+            unsure = ~sure
+            if unsure.any():
+                d[unsure], i[unsure] = tree.query(q[unsure], k=int(k), workers=1)
+        else:
+            d, i = tree.query(q, k=int(k), workers=1)
         moved = _project_rows(q, points, i, d, compiled, max_move=max_move, max_residual=max_residual)
         if nearest is not None:  # before the write: q may be a view of out
             nearest[lo : lo + chunk] = _nearest_after_move(moved, q, points, i, d, tree, compiled)
@@ -559,8 +626,44 @@ def clamp_to_inputs_naive(queries: np.ndarray, points: np.ndarray, *, k: int = d
     return out
 
 
+class RefinementInputs(NamedTuple):
+    """What the refinement needs of a pass's input alone (`prepare_refinement`): ``order``, the
+    input's Morton order; ``points`` (N, 3) float64 in that order; ``tree``, a k-d tree of them;
+    and their `input_neighbours` (``radii``, ``around``, ``table``). ``spread`` and ``count`` are
+    what they were prepared for."""
+
+    order: np.ndarray
+    points: np.ndarray
+    tree: object
+    radii: np.ndarray | None
+    around: np.ndarray
+    table: NeighbourTable | None
+    spread: int
+    count: int
+
+
+def prepare_refinement(points: np.ndarray, *, count: int, spread: int = defaults.SPREAD_ITERS,
+                       workers: int = -1) -> RefinementInputs:
+    """The part of `refine_candidates` that reads only the input ``points`` (N, 3), for ``count``
+    candidates: its Morton order, one k-d tree, and one query of the inputs' own neighbours. The
+    pipeline runs it on a thread of its own while the network runs, since it needs no candidate."""
+    from puup.geometry import order_points_spatially
+
+    check_points(points)
+    order = order_points_spatially(points)
+    ordered = np.ascontiguousarray(np.asarray(points, np.float64)[order])
+    tree = _input_tree(ordered, None)
+    looked_up = use_kernels(count)  # the table only pays where the kernels run
+    # the inputs' own neighbours, queried once for the spreading's density, the clamp's regions and the projections
+    radii, around, table = input_neighbours(
+        ordered, tree, radius_k=defaults.SPREAD_DENSITY_NEIGHBOURS if spread > 0 else 0, around_k=defaults.CLAMP_NEIGHBOURS,
+        table_k=defaults.TABLE_NEIGHBOURS if looked_up else 0, workers=workers)
+    return RefinementInputs(order, ordered, tree, radii, around, table, int(spread), int(count))
+
+
 def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float, spread: int = defaults.SPREAD_ITERS,
-                      workers: int = -1, overwrite: bool = False) -> np.ndarray:
+                      workers: int = -1, overwrite: bool = False, sources: np.ndarray | None = None,
+                      inputs: RefinementInputs | None = None) -> np.ndarray:
     """The whole refinement of one pass, in the module docstring's order: `project_to_surface`,
     `spread_points` (``spread`` iterations; 0 skips it and the projection before it),
     `project_to_surface`, `clamp_to_inputs`.
@@ -578,29 +681,49 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     Each step after the spreading writes into the array before it. overwrite: the first step, too,
     writes into ``candidates``, a float64 array the caller no longer needs (the pipeline's own
     buffer: at 4M candidates one array is 96 MB, and the refinement's peak holds three fewer
-    than when every step made a new one). Returns (M, 3) float64 in the candidates' order
-    (``candidates`` itself when overwrite and spread is 0).
+    than when every step made a new one). sources: (M,) integer, the index in ``points`` of the
+    input each candidate came from (the pipeline's: output row j * P + i of a patch comes from its
+    point i). Where the compiled kernels run, the inputs' `NeighbourTable` is queried with their
+    other neighbours, and each projection looks its candidates' 10 nearest inputs up in it, from
+    the sources and then from each candidate's nearest input (`project_to_surface`'s seeds), instead
+    of querying the tree for all of them (4M candidates from 1M points: 15.8 -> 13.7 s, medians of
+    three alternating runs; the result identical). inputs: `prepare_refinement` of these ``points``
+    for M candidates and this ``spread``, when the caller prepared it (None: prepared here).
+    Returns (M, 3) float64 in the candidates' order (``candidates`` itself when overwrite and
+    spread is 0).
     """
-    from puup.geometry import order_points_spatially
-
     check_points(candidates, name="candidates")
     check_points(points)
-    ordered = np.ascontiguousarray(np.asarray(points, np.float64)[order_points_spatially(points)])
-    tree = _input_tree(ordered, None)
-    # the inputs' own neighbours, queried once for the spreading's density and the clamp's regions
-    radii, around = input_neighbours(ordered, tree, radius_k=defaults.SPREAD_DENSITY_NEIGHBOURS if spread > 0 else 0,
-                                     around_k=defaults.CLAMP_NEIGHBOURS, workers=workers)
+    _check_given(sources, (len(candidates),), "sources", "i")
+    if sources is not None:
+        _check_index_values(sources, len(points), "sources")
+    if inputs is None:
+        inputs = prepare_refinement(points, count=len(candidates), spread=spread, workers=workers)
+    elif (len(inputs.points) != len(points) or inputs.count != len(candidates) or inputs.spread != spread
+          or not np.array_equal(inputs.points, np.asarray(points, np.float64)[inputs.order])):
+        raise ValueError(f"inputs were prepared for other points, or for {inputs.count} candidates and spread {inputs.spread} "
+                         f"instead of {len(candidates)} and {spread}; pass prepare_refinement() of these")
+    order, ordered, tree, radii, around, table = inputs[:6]
+    seeds = None  # where each candidate came from, in the ordered input
+    if table is not None and sources is not None:
+        rank = _index_array(len(ordered), len(ordered))
+        rank[order] = np.arange(len(ordered))
+        seeds = rank[sources]
+        del rank
     nearest = _index_array(len(ordered), len(candidates))  # each step's nearest input, from the projection before it
     if spread > 0:  # on the surface first, so that the springs push along it
         candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=candidates if overwrite else None,
-                                        nearest=nearest)
+                                        nearest=nearest, seeds=seeds, table=table if seeds is not None else None)
         # the projection's result is ours (or, with overwrite, the caller's to give)
         candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree, overwrite=True,
                                    radii=radii, nearest=nearest)
+        seeds = nearest if table is not None else None  # the spreading moves each candidate a little from its nearest input
     # from here on each step writes into the array before it: the spreading's own result, or (no
     # spreading, overwrite) the caller's
     own = candidates if spread > 0 or overwrite else None
-    candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=own, nearest=nearest)
+    # the projection reads each chunk's seeds before it writes that chunk's nearest inputs over them
+    candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=own, nearest=nearest, seeds=seeds,
+                                    table=table if seeds is not None else None)
     return clamp_to_inputs(candidates, ordered, workers=workers, tree=tree, out=candidates, around=around, nearest=nearest)
 
 

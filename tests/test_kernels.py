@@ -98,3 +98,42 @@ def test_spread_step_and_clamp_offsets_by_hand():
     around = np.array([[1, 2], [0, 2], [1, 3], [2, 4], [3, 2]])
     out = kernels.clamp_offsets(np.array([[5.5, 0.0, 0.0], [2.0, 0.5, 0.0]]), row, np.array([4, 2]), around)
     assert_close(out, np.array([[4.0, 0.0, 0.0], [2.0, 0.0, 0.0]]), atol=1e-12)
+
+
+def test_nearest_in_table_is_the_trees_k_nearest_where_it_says_it_is_sure():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(4000, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    points[3000:3100] = points[2000:2100]  # exact duplicates: rows whose first entry is another point
+    tree = cKDTree(points)
+    reach_d, table = tree.query(points, k=25)
+    table = table.astype(np.int32)
+    sources = rng.integers(0, 4000, 20000)
+    queries = points[sources] + rng.normal(0, 0.01, (20000, 3))
+    dist, idx, sure = kernels.nearest_in_table(queries, points, sources, table, reach_d[:, -1], 10)
+    assert dist.shape == idx.shape == (20000, 10) and idx.dtype == np.int64 and sure.dtype == bool
+    assert 0.9 < sure.mean() < 1.0  # most queries, not all: some sit near the edge of their row's ball
+    td, ti = tree.query(queries, k=11)
+    assert np.array_equal(dist[sure], td[sure, :10])  # the tree's own sums, to the bit
+    unique = sure & np.all(np.diff(td, axis=1) > 0, axis=1)  # equally near points may come in either order
+    assert 0 < unique.sum() < sure.sum() and np.array_equal(idx[unique], ti[unique, :10])
+    # a seed far from its query (another random point) makes it unsure, and is right where it is sure
+    far_d, _, far = kernels.nearest_in_table(queries, points, (sources + 2000) % 4000, table, reach_d[:, -1], 10, hops=0)
+    assert far.mean() < 0.02 and np.array_equal(far_d[far], td[far, :10])
+    assert not np.array_equal(far_d[~far], td[~far, :10])
+    # hops move to a nearer point of the row first: from a neighbour of the source, as sure
+    _, _, hopped = kernels.nearest_in_table(queries, points, table[sources, 3], table, reach_d[:, -1], 10, hops=2)
+    assert hopped.mean() > 0.9 * sure.mean()
+
+
+def test_nearest_in_table_rejects():
+    points = np.zeros((10, 3))
+    table, reach = np.tile(np.arange(6), (10, 1)), np.ones(10)
+    with pytest.raises(ValueError, match=r"queries \(M, 3\), seeds \(M,\), table \(N, w >= k\)"):
+        kernels.nearest_in_table(np.zeros((2, 3)), points, np.zeros(2, int), table, reach, 7)
+    with pytest.raises(ValueError, match=r"seeds must index the 10 points, got values in \[0, 10\]"):
+        kernels.nearest_in_table(np.zeros((2, 3)), points, np.array([0, 10]), table, reach, 3)
+    with pytest.raises(ValueError, match=r"table must index the 10 points, got values in \[0, 11\]"):
+        kernels.nearest_in_table(np.zeros((2, 3)), points, np.array([0, 1]), np.where(np.eye(10, 6) > 0, 11, table), reach, 3)

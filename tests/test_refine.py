@@ -500,13 +500,65 @@ def test_input_neighbours_are_the_queries_each_step_made():
 
     points = _sphere(2000, 5)
     tree = cKDTree(points)
-    radii, around = R.input_neighbours(points, tree, radius_k=10, around_k=8, chunk=300, workers=2)
+    radii, around, table = R.input_neighbours(points, tree, radius_k=10, around_k=8, chunk=300, workers=2)
     d, i = tree.query(points, k=11)
-    assert radii.shape == (2000,) and around.shape == (2000, 8) and around.dtype == np.int32
+    assert radii.shape == (2000,) and around.shape == (2000, 8) and around.dtype == np.int32 and table is None
     assert_close(radii, d[:, 10], atol=0)
     assert np.array_equal(around, i[:, 1:9])
-    none, just = R.input_neighbours(points, tree, radius_k=0, around_k=8)
+    none, just, _ = R.input_neighbours(points, tree, radius_k=0, around_k=8)
     assert none is None and np.array_equal(just, around)
+    # the table: each point's 25 nearest, itself first, from the same query
+    again, also, table = R.input_neighbours(points, tree, radius_k=10, around_k=8, table_k=25, chunk=300, workers=2)
+    d, i = tree.query(points, k=25)
+    assert np.array_equal(again, radii) and np.array_equal(also, around)
+    assert table.idx.shape == (2000, 25) and table.idx.dtype == np.int32 and np.array_equal(table.idx, i)
+    assert np.array_equal(table.idx[:, 0], np.arange(2000))
+    assert_close(table.reach, d[:, 24], atol=0)
+
+
+def test_projections_from_the_neighbour_table_equal_the_trees(monkeypatch):
+    from scipy.spatial import cKDTree
+
+    from puup import defaults
+
+    monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", 0)  # the table is the compiled path's
+    rng = np.random.default_rng(24)
+    points = _sphere(3000, 7) * [1.0, 0.7, 0.4]
+    sources = rng.integers(0, 3000, 12000)
+    queries = points[sources] + rng.normal(0, 0.01, (12000, 3))
+    tree = cKDTree(points)
+    table = R.input_neighbours(points, tree, radius_k=0, around_k=8, table_k=defaults.TABLE_NEIGHBOURS).table
+    plain, nearest = np.empty(12000, np.int32), np.empty(12000, np.int32)
+    expected = R.project_to_surface(queries, points, tree=tree, nearest=plain)
+    looked_up = R.project_to_surface(queries, points, tree=tree, nearest=nearest, seeds=sources, table=table, chunk=1000)
+    assert_close(looked_up, expected, atol=0)
+    assert np.array_equal(nearest, plain)
+    # seeds far from their queries only make the table unsure, never wrong
+    far = R.project_to_surface(queries, points, tree=tree, seeds=rng.integers(0, 3000, 12000), table=table)
+    assert_close(far, expected, atol=0)
+    with pytest.raises(ValueError, match="give both seeds and table, or neither"):
+        R.project_to_surface(queries, points, seeds=sources)
+    with pytest.raises(ValueError, match=r"seeds must index the 3000 points, got values in \[-1, "):
+        R.project_to_surface(queries, points, seeds=np.concatenate([[-1], sources[1:]]), table=table)
+    with pytest.raises(ValueError, match=r"table.idx must be an integer array of shape \(3000, >= 10\), got int32 \(3000, 8\)"):
+        R.project_to_surface(queries, points, seeds=sources, table=R.NeighbourTable(table.idx[:, :8].copy(), table.reach))
+
+
+@pytest.mark.parametrize("spread", [0, 4])
+def test_refine_candidates_given_their_sources_gives_the_same_result(monkeypatch, spread):
+    from puup import defaults
+
+    monkeypatch.setattr(defaults, "KERNEL_MIN_POINTS", 0)
+    rng = np.random.default_rng(25)
+    points = _sphere(3000, 8) * [1.0, 0.7, 0.4]
+    sources = rng.integers(0, 3000, 12000).astype(np.int32)
+    candidates = points[sources] + rng.normal(0, 0.01, (12000, 3))
+    refined = R.refine_candidates(candidates, points, rate=4, spread=spread)
+    assert_close(R.refine_candidates(candidates, points, rate=4, spread=spread, sources=sources), refined, atol=0)
+    with pytest.raises(ValueError, match=r"sources must be an integer array of shape \(12000,\), got float64 \(12000,\)"):
+        R.refine_candidates(candidates, points, rate=4, sources=sources.astype(float))
+    with pytest.raises(ValueError, match=r"sources must index the 3000 points, got values in \[0, 3000\]"):
+        R.refine_candidates(candidates, points, rate=4, sources=np.where(sources == sources.max(), 3000, sources))
 
 
 def test_steps_given_the_tables_they_would_query_give_the_same_result(refine_form):
@@ -516,7 +568,7 @@ def test_steps_given_the_tables_they_would_query_give_the_same_result(refine_for
     points = _sphere(2500, 6)
     queries = points[rng.integers(0, 2500, 7500)] + rng.normal(0, 0.01, (7500, 3))
     tree = cKDTree(points)
-    radii, around = R.input_neighbours(points, tree, radius_k=10, around_k=8)
+    radii, around, _ = R.input_neighbours(points, tree, radius_k=10, around_k=8)
     nearest = tree.query(queries, k=1)[1].astype(np.int32)
     assert_close(R.spread_points(queries, points, rate=3, radii=radii, nearest=nearest),
                  R.spread_points(queries, points, rate=3), atol=0)

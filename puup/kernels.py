@@ -278,6 +278,104 @@ def spread_step(points: np.ndarray, lo: int, idx: np.ndarray, target: np.ndarray
 
 
 @numba.njit(cache=True, nogil=True)
+def _bucket(keys, n, starts, members):  # pragma: no cover - compiled
+    for m in range(len(keys)):
+        starts[keys[m] + 1] += 1
+    for p in range(n):
+        starts[p + 1] += starts[p]
+    fill = starts[:-1].copy()
+    for m in range(len(keys)):
+        members[fill[keys[m]]] = m
+        fill[keys[m]] += 1
+
+
+def bucket_by(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows grouped by key: keys (M,) integers in [0, n) -> starts (n + 1,) and members (M,),
+    int32 (int64 past 2^31 rows), so that the rows with key p are
+    ``members[starts[p] : starts[p + 1]]``, in increasing order (a counting sort)."""
+    keys = np.ascontiguousarray(keys)
+    if keys.ndim != 1:
+        raise ValueError(f"keys must be (M,), got {keys.shape}")
+    _check_indices(keys, n, "keys")
+    small = len(keys) < 2**31
+    starts = np.zeros(n + 1, np.int32 if small else np.int64)
+    members = np.empty(len(keys), np.int32 if small else np.int64)
+    _bucket(keys, int(n), starts, members)
+    return starts, members
+
+
+@numba.njit(cache=True, nogil=True)
+def _neighbours_in_buckets(grouped, members, starts, inputs, table, reach, first, last, idx, unsure):  # pragma: no cover
+    k = idx.shape[1]
+    d2s = np.empty(k)
+    rows = np.empty(k, np.int64)
+    count = 0
+    for s in range(first, last):
+        bx, by, bz = inputs[s, 0], inputs[s, 1], inputs[s, 2]
+        for tq in range(starts[s], starts[s + 1]):
+            qx, qy, qz = grouped[tq, 0], grouped[tq, 1], grouped[tq, 2]
+            n = 0
+            for j in range(table.shape[1]):
+                p = table[s, j]
+                for t in range(starts[p], starts[p + 1]):
+                    if t == tq:
+                        continue
+                    dx, dy, dz = grouped[t, 0] - qx, grouped[t, 1] - qy, grouped[t, 2] - qz
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if n == k and d2 >= d2s[k - 1]:
+                        continue
+                    pos = n if n < k else k - 1
+                    while pos > 0 and d2s[pos - 1] > d2:
+                        if pos < k:
+                            d2s[pos] = d2s[pos - 1]
+                            rows[pos] = rows[pos - 1]
+                        pos -= 1
+                    d2s[pos] = d2
+                    rows[pos] = members[t]
+                    if n < k:
+                        n += 1
+            m = members[tq]
+            for j in range(n):
+                idx[m, j] = rows[j]
+            dx, dy, dz = bx - qx, by - qy, bz - qz
+            if not (n == k and 2.0 * (math.sqrt(d2s[k - 1]) + math.sqrt(dx * dx + dy * dy + dz * dz)) < reach[s] * _SURE):
+                unsure[count] = m
+                count += 1
+    return count
+
+
+def neighbours_in_buckets(grouped: np.ndarray, members: np.ndarray, starts: np.ndarray, inputs: np.ndarray, table: np.ndarray,
+                          reach: np.ndarray, first: int, last: int, idx: np.ndarray) -> np.ndarray:
+    """The k nearest other queries of every query whose nearest input is one of ``first .. last``,
+    found through those inputs' rows of the table instead of a k-d tree of the queries, where
+    that is certain; written into rows of ``idx`` (M, k) integer. Returns the rows it could not
+    make certain (members' dtype), for the caller's tree.
+
+    The M queries are grouped by nearest input (`bucket_by`: starts (N + 1,), members (M,)), and
+    grouped (M, 3) float64 holds their positions in that order, ``queries[members]``, so that
+    each bucket is read from one run of memory. inputs (N, 3) float64; table (N, w) and reach
+    (N,): the inputs' `nearest_in_table` table. A query q of input s looks at the queries of the
+    inputs in s's row. Any query q' within d_k of q is nearer to its own nearest input than to s,
+    so that input lies within 2 (d_k + |q - s|) of s: when that is under reach[s] (by
+    defaults.NEAREST_MARGIN), it is in s's row and q' was seen. The neighbours are sorted by
+    distance (equal distances in the order seen). Only the shapes are checked: the buckets and
+    table are the caller's to make valid (`refine.spread_points` makes them).
+    """
+    m, n = len(members), len(inputs)
+    if (grouped.shape != (m, 3) or grouped.dtype != np.float64 or not grouped.flags.c_contiguous or starts.shape != (n + 1,)
+            or inputs.shape != (n, 3) or table.ndim != 2 or len(table) != n or reach.shape != (n,) or idx.ndim != 2
+            or len(idx) != m or not 0 <= first <= last <= n):
+        raise ValueError(f"grouped (M, 3) float64 C-ordered, members (M,), starts (N + 1,), inputs (N, 3), table (N, w), "
+                         f"reach (N,), idx (M, k) and 0 <= first <= last <= N expected, got {grouped.shape}, "
+                         f"{members.shape}, {starts.shape}, {inputs.shape}, {table.shape}, {reach.shape}, {idx.shape}, "
+                         f"first={first}, last={last}")
+    unsure = np.empty(int(starts[last] - starts[first]), members.dtype)
+    count = _neighbours_in_buckets(grouped, members, starts, np.ascontiguousarray(inputs, np.float64), table,
+                                   np.ascontiguousarray(reach, np.float64), int(first), int(last), idx, unsure)
+    return unsure[:count]
+
+
+@numba.njit(cache=True, nogil=True)
 def _clamp(q, points, nearest, around, out):  # pragma: no cover - compiled
     for m in range(len(q)):
         p = nearest[m]

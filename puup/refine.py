@@ -459,6 +459,8 @@ def spread_points(
     overwrite: bool = False,
     radii: np.ndarray | None = None,
     nearest: np.ndarray | None = None,
+    table: NeighbourTable | None = None,
+    update_nearest: bool = False,
 ) -> np.ndarray:
     """Push apart new points that sit closer together than an even sampling would.
 
@@ -476,7 +478,13 @@ def spread_points(
     possibly ``queries`` itself); iters 0 returns a copy. radii: (N,) each input point's
     distance to its ``density_k``-th nearest other input, and nearest: (M,) the index of each
     query's nearest input, when the caller has them (`refine_candidates`: `input_neighbours`,
-    and the projection before, ``project_to_surface(nearest=...)``); None: queried here.
+    and the projection before, ``project_to_surface(nearest=...)``); None: queried here. table: the
+    inputs' `NeighbourTable`, with nearest; where the compiled kernels run, each point's new
+    neighbours are then found among the points whose nearest inputs are in its nearest input's row
+    (`kernels.neighbours_in_buckets`), and a k-d tree of the new points answers only those that
+    leaves unsure (21 % of the 1M cloud's 4M candidates); the same neighbours, so the same result.
+    update_nearest: ``nearest`` is the caller's to overwrite; with a table it then holds each
+    point's nearest input as of the last refresh of the neighbours (instead of a new array).
     """
     check_points(queries, name="queries")
     check_points(points)
@@ -498,14 +506,27 @@ def spread_points(
         from puup import kernels
     _check_given(radii, (len(points),), "radii", "f")
     _check_given(nearest, (len(out),), "nearest", "i")
-    target = _local_spacing(out, points, _input_tree(points, tree), rate=rate, spacing=spacing, k=density_k, chunk=chunk,
+    tree = _input_tree(points, tree)
+    bucketed = compiled and table is not None and nearest is not None
+    if bucketed:
+        _check_table(table, len(points), 1)
+        _check_index_values(nearest, len(points), "nearest")
+    target = _local_spacing(out, points, tree, rate=rate, spacing=spacing, k=density_k, chunk=chunk,
                             workers=workers, radii=radii, nearest=nearest)
     idx = _index_array(len(out), len(out), k)  # 96 MB, not 192, at 4M points
+    near = nearest  # each point's nearest input, where the neighbours are bucketed: exact for out
     for it in range(iters):
         new = spare if spare is not None else np.empty_like(out)
-        # the new points, for their own neighbours; sliding-midpoint splits build in 0.8 s instead of 1.3 s at 4M
-        # points, and query as fast
-        among = cKDTree(out, balanced_tree=False) if it % refresh == 0 else None
+        among = None
+        if it % refresh == 0 and bucketed:
+            if it > 0:  # the points have moved: their nearest inputs again, into an array of ours
+                near = _nearest_again(out, points, tree, near, near if update_nearest or near is not nearest else None, table,
+                                      chunk, workers)
+            _neighbours_by_bucket(out, points, near, table, idx, k, new, chunk, workers)
+        elif it % refresh == 0:
+            # the new points, for their own neighbours; sliding-midpoint splits build in 0.8 s instead of 1.3 s at 4M
+            # points, and query as fast
+            among = cKDTree(out, balanced_tree=False)
 
         def step_chunk(lo: int) -> None:
             q = out[lo : lo + chunk]
@@ -522,6 +543,64 @@ def spread_points(
         spare = out if it > 0 or owned else None
         out = new
     return out
+
+
+def _nearest_again(queries: np.ndarray, points: np.ndarray, tree, seeds: np.ndarray, out: np.ndarray | None,
+                   table: NeighbourTable, chunk: int, workers: int) -> np.ndarray:
+    """Each query's nearest input (M,), exact, from ``seeds`` (an input near each: where it was
+    nearest before a move) through `kernels.nearest_in_table`, and the tree where that is unsure;
+    written into ``out`` (may be ``seeds``: each chunk reads its seeds first) or a new array."""
+    from puup import kernels
+
+    out = _index_array(len(points), len(queries)) if out is None else out
+
+    def chunk_work(lo: int) -> None:
+        q = queries[lo : lo + chunk]
+        _, i, sure = kernels.nearest_in_table(q, points, seeds[lo : lo + chunk], table.idx, table.reach, 1, table_checked=True)
+        found = i[:, 0]
+        if not sure.all():
+            found[~sure] = tree.query(q[~sure], k=1, workers=1)[1]
+        out[lo : lo + chunk] = found
+
+    _run_in_chunks(chunk_work, len(queries), chunk, workers)
+    return out
+
+
+def _neighbours_by_bucket(queries: np.ndarray, points: np.ndarray, nearest: np.ndarray, table: NeighbourTable,
+                          idx: np.ndarray, k: int, scratch: np.ndarray, chunk: int, workers: int) -> None:
+    """Write each query's ``k`` nearest other queries into ``idx`` (M, k), as a k-d tree of the
+    queries would (its k + 1 nearest but the first): `kernels.neighbours_in_buckets` by each
+    query's exact ``nearest`` input, and a tree, built only then, for the rows that leaves unsure.
+    scratch: an (M, 3) float64 array free to overwrite (the spreading's next iterate), for the
+    queries grouped by nearest input."""
+    from scipy.spatial import cKDTree
+
+    from puup import kernels
+
+    starts, members = kernels.bucket_by(nearest, len(points))
+    np.take(queries, members, axis=0, out=scratch)
+    unsure: list[np.ndarray] = []
+    # chunks of inputs holding about `chunk` queries each
+    bounds = np.searchsorted(starts, np.arange(0, len(queries), chunk))
+    bounds = np.unique(np.concatenate([bounds, [len(points)]]))
+
+    def chunk_work(i: int) -> None:
+        found = kernels.neighbours_in_buckets(scratch, members, starts, points, table.idx, table.reach, int(bounds[i]),
+                                              int(bounds[i + 1]), idx)
+        if len(found):
+            unsure.append(found)
+
+    _run_in_chunks(chunk_work, len(bounds) - 1, 1, workers)
+    del starts, members
+    if unsure:
+        among = cKDTree(queries, balanced_tree=False)
+
+        def tree_work(i: int) -> None:
+            for lo in range(0, len(unsure[i]), chunk):
+                part = unsure[i][lo : lo + chunk]
+                idx[part] = among.query(queries[part], k=k + 1, workers=1)[1][:, 1:]
+
+        _run_in_chunks(tree_work, len(unsure), 1, workers)
 
 
 def spread_points_naive(queries: np.ndarray, points: np.ndarray, *, rate: float, iters: int = defaults.SPREAD_ITERS,
@@ -681,7 +760,8 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     Each step after the spreading writes into the array before it. overwrite: the first step, too,
     writes into ``candidates``, a float64 array the caller no longer needs (the pipeline's own
     buffer: at 4M candidates one array is 96 MB, and the refinement's peak holds three fewer
-    than when every step made a new one). sources: (M,) integer, the index in ``points`` of the
+    than when every step made a new one); and ``sources``, too, which then holds each candidate's
+    nearest input in Morton order (16 MB fewer). sources: (M,) integer, the index in ``points`` of the
     input each candidate came from (the pipeline's: output row j * P + i of a patch comes from its
     point i). Where the compiled kernels run, the inputs' `NeighbourTable` is queried with their
     other neighbours, and each projection looks its candidates' 10 nearest inputs up in it, from
@@ -704,20 +784,27 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
         raise ValueError(f"inputs were prepared for other points, or for {inputs.count} candidates and spread {inputs.spread} "
                          f"instead of {len(candidates)} and {spread}; pass prepare_refinement() of these")
     order, ordered, tree, radii, around, table = inputs[:6]
+    nearest = None  # each step's nearest input, from the projection before it
     seeds = None  # where each candidate came from, in the ordered input
     if table is not None and sources is not None:
         rank = _index_array(len(ordered), len(ordered))
         rank[order] = np.arange(len(ordered))
-        seeds = rank[sources]
+        if overwrite and sources.dtype == rank.dtype:  # the caller's buffer: seeds, then each step's nearest inputs
+            np.take(rank, sources, out=sources)
+            seeds = nearest = sources
+        else:
+            seeds = rank[sources]
         del rank
-    nearest = _index_array(len(ordered), len(candidates))  # each step's nearest input, from the projection before it
+    if nearest is None:
+        nearest = _index_array(len(ordered), len(candidates))
     if spread > 0:  # on the surface first, so that the springs push along it
         candidates = project_to_surface(candidates, ordered, workers=workers, tree=tree, out=candidates if overwrite else None,
                                         nearest=nearest, seeds=seeds, table=table if seeds is not None else None)
         # the projection's result is ours (or, with overwrite, the caller's to give)
         candidates = spread_points(candidates, ordered, rate=rate, iters=spread, workers=workers, tree=tree, overwrite=True,
-                                   radii=radii, nearest=nearest)
-        seeds = nearest if table is not None else None  # the spreading moves each candidate a little from its nearest input
+                                   radii=radii, nearest=nearest, table=table, update_nearest=True)
+        # each candidate's nearest input before the last moves of the spreading, a little way from it
+        seeds = nearest if table is not None else None
     # from here on each step writes into the array before it: the spreading's own result, or (no
     # spreading, overwrite) the caller's
     own = candidates if spread > 0 or overwrite else None

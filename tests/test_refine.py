@@ -555,6 +555,10 @@ def test_refine_candidates_given_their_sources_gives_the_same_result(monkeypatch
     candidates = points[sources] + rng.normal(0, 0.01, (12000, 3))
     refined = R.refine_candidates(candidates, points, rate=4, spread=spread)
     assert_close(R.refine_candidates(candidates, points, rate=4, spread=spread, sources=sources), refined, atol=0)
+    # overwrite: the candidates and the int32 sources are the refinement's buffers (the pipeline's own)
+    given, buffer = candidates.copy(), sources.copy()
+    assert_close(R.refine_candidates(given, points, rate=4, spread=spread, sources=buffer, overwrite=True), refined, atol=0)
+    assert not np.array_equal(buffer, sources) and buffer.min() >= 0 and buffer.max() < 3000
     with pytest.raises(ValueError, match=r"sources must be an integer array of shape \(12000,\), got float64 \(12000,\)"):
         R.refine_candidates(candidates, points, rate=4, sources=sources.astype(float))
     with pytest.raises(ValueError, match=r"sources must index the 3000 points, got values in \[0, 3000\]"):

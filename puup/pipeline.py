@@ -343,7 +343,7 @@ def upsample_pass(
     background = ThreadPoolExecutor(1, thread_name_prefix="puup-refine") if refine and use_kernels(r * len(points)) else None
     # in a list that the refinement empties, so that the future does not keep the 150 MB for the merge after it
     prepared = None if background is None else background.submit(
-        lambda: [prepare_refinement(points, count=r * len(points), spread=spread)])
+        lambda: [prepare_refinement(points, count=r * len(points), spread=spread, workers=1)])
     try:
         return _upsample_pass(points, model, n_out, batch_size=batch_size, start=start, refine=refine, spread=spread,
                               on_batch=on_batch, tiling=tiling, prepared=prepared, t0=t0)

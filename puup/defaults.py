@@ -57,6 +57,10 @@ TABLE_NEIGHBOURS = 25
 # kernels.nearest_in_table: how many times a query may move from its seed to a nearer point of the seed's row
 # (1 takes the certain share from 51 % to 92 % for the network's outputs from their source points; 2: 93 %).
 TABLE_HOPS = 2
+# Leaf size of the spreading's k-d tree of the new points: 32 points per leaf instead of scipy's 16 holds 4M
+# points in 73 MiB instead of 98 (it is built at the refinement's peak) and queries as fast or faster (0.35 against
+# 0.44 s for 500,000 7-nearest queries); the neighbours found are the same.
+SPREAD_TREE_LEAF = 32
 # Noise estimate of the input (refine.estimate_noise): neighbours of the quadric each sampled point is compared
 # with (the refinement's own 10), and how many points are sampled (seeded; all of a smaller cloud).
 NOISE_NEIGHBOURS = 10

@@ -433,6 +433,7 @@ class _OpenvinoSession:
         from openvino.frontend import FrontEndManager
 
         self.threads = threads
+        self.compiled = []  # the compiled parts (one, or split_for_bf16's)
         self.parts = None  # in mixed bf16: one (infer request, its sources) per part of split_for_bf16
         try:
             # the ONNX frontend alone: Core.read_model tries every frontend on a file it cannot parse,
@@ -473,8 +474,8 @@ class _OpenvinoSession:
         split = split_for_bf16(self.model) if bf16 else PrecisionSplit([(self.model, "f32")], [[None]])
         core = ov.Core()
         try:
-            requests = [core.compile_model(m, "CPU", openvino_config(self.threads, precision=p)).create_infer_request()
-                        for m, p in split.parts]
+            self.compiled = [core.compile_model(m, "CPU", openvino_config(self.threads, precision=p)) for m, p in split.parts]
+            requests = [c.create_infer_request() for c in self.compiled]
         except Exception as exc:  # openvino raises its own exception types
             raise InputError(
                 f"{{model}} {path} cannot be compiled by OpenVINO ({self.error_line(exc)}); use {{engine}} onnxruntime",
@@ -485,7 +486,10 @@ class _OpenvinoSession:
             self.parts = list(zip(requests, split.sources))
 
     def release_memory(self, patch: np.ndarray) -> None:
-        """Nothing to do: OpenVINO's CPU plugin keeps no arena of onnxruntime's kind."""
+        """Each compiled part gives back its intermediate buffers (``CompiledModel.release_memory``);
+        the next run allocates them again."""
+        for compiled in self.compiled:
+            compiled.release_memory()
 
     def run(self, patches: np.ndarray) -> np.ndarray:
         if self.parts is None:
@@ -625,8 +629,9 @@ class Model:
 
     def release_memory(self) -> None:
         """Give back the working memory the engine kept from its runs (the pipeline calls it after
-        a pass's last batch): onnxruntime's arena held 106 MiB after two-patch batches of cell
-        patches and 11 MiB after this, which runs `probe_patch` once (a few ms)."""
+        a pass's last batch, before the refinement's peak): onnxruntime's arena held 106 MiB after
+        two-patch batches of cell patches and 11 MiB after this, which runs `probe_patch` once (a
+        few ms); OpenVINO's compiled parts release their intermediate buffers."""
         self.session.release_memory(probe_patch(self.patch_size))
 
     def run(self, patches: np.ndarray) -> np.ndarray:

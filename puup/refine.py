@@ -526,7 +526,7 @@ def spread_points(
         elif it % refresh == 0:
             # the new points, for their own neighbours; sliding-midpoint splits build in 0.8 s instead of 1.3 s at 4M
             # points, and query as fast
-            among = cKDTree(out, balanced_tree=False)
+            among = cKDTree(out, balanced_tree=False, leafsize=defaults.SPREAD_TREE_LEAF)
 
         def step_chunk(lo: int) -> None:
             q = out[lo : lo + chunk]
@@ -578,7 +578,7 @@ def _neighbours_by_bucket(queries: np.ndarray, points: np.ndarray, nearest: np.n
     from puup import kernels
 
     starts, members = kernels.bucket_by(nearest, len(points))
-    np.take(queries, members, axis=0, out=scratch)
+    np.take(queries, members, axis=0, out=scratch, mode="clip")  # members are valid; "raise" would buffer 96 MB
     unsure: list[np.ndarray] = []
     # chunks of inputs holding about `chunk` queries each
     bounds = np.searchsorted(starts, np.arange(0, len(queries), chunk))
@@ -593,7 +593,7 @@ def _neighbours_by_bucket(queries: np.ndarray, points: np.ndarray, nearest: np.n
     _run_in_chunks(chunk_work, len(bounds) - 1, 1, workers)
     del starts, members
     if unsure:
-        among = cKDTree(queries, balanced_tree=False)
+        among = cKDTree(queries, balanced_tree=False, leafsize=defaults.SPREAD_TREE_LEAF)
 
         def tree_work(i: int) -> None:
             for lo in range(0, len(unsure[i]), chunk):

@@ -248,3 +248,14 @@ def test_chunked_mode_runs_bf16_in_every_chunk_and_records_it(ov, tmp_path):
     assert manifest["arguments"]["precision"] == "bf16"
     with pytest.raises(InputError, match=r"holds a run with other arguments \(precision\)"):
         chunks.upsample_file_chunked(src, out, options=chunks.UpsampleOptions(engine="openvino"), **kw)
+
+
+def test_release_memory_frees_every_part_and_changes_no_output(models):
+    mixed = models[2]
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(2, 1024, 3))
+    x = (x / np.linalg.norm(x, axis=2, keepdims=True).max(axis=1, keepdims=True)).astype(np.float32)
+    before = mixed.run(x)
+    assert len(mixed.session.compiled) > 1  # split_for_bf16's parts
+    mixed.release_memory()
+    np.testing.assert_array_equal(mixed.run(x), before)

@@ -307,3 +307,12 @@ def test_chunked_mode_builds_the_engine_in_every_chunk_and_records_it(ov, tmp_pa
     assert manifest["arguments"]["engine"] == "openvino"
     with pytest.raises(InputError, match=r"holds a run with other arguments \(engine\)"):
         chunks.upsample_file_chunked(src, out, **kw)
+
+
+def test_openvino_release_memory_changes_no_output(both):
+    _, net = both
+    x = sheet_patches(2, 1024, seed=4)
+    before = net.run(x)
+    assert len(net.session.compiled) == 1
+    net.release_memory()
+    np.testing.assert_array_equal(net.run(x), before)

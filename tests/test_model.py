@@ -149,3 +149,25 @@ def test_onnxruntime_threads_flush_denormals_to_the_same_outputs(precision):
     worker.start()
     worker.join()
     assert keeps_denormals() and seen == [True]
+
+
+def test_release_memory_asks_the_arena_to_shrink_and_changes_no_output():
+    import numpy as np
+
+    net = Model(threads=2)
+    rng = np.random.default_rng(1)
+    patches = rng.normal(size=(2, 1024, 3))
+    patches = (patches / np.linalg.norm(patches, axis=2, keepdims=True).max(axis=1, keepdims=True)).astype(np.float32)
+    before = net.run(patches)
+    real, seen = net.session.session, []
+
+    class Spy:  # what the release's run asks onnxruntime for (its arena statistics are not exposed)
+        def run(self, names, feeds, options=None):
+            seen.append(None if options is None else options.get_run_config_entry("memory.enable_memory_arena_shrinkage"))
+            return real.run(names, feeds, options)
+
+    net.session.session = Spy()
+    net.release_memory()
+    assert seen == ["cpu:0"]
+    np.testing.assert_array_equal(net.run(patches), before)
+    assert seen == ["cpu:0", None]  # the batches after it run without shrinking

@@ -418,3 +418,11 @@ def test_large_passes_order_their_patches_on_threads_with_the_compiled_fps_to_th
     threaded, stats = pipeline.upsample_pass(points, model, 36000, refine=False)
     assert stats.tiling == "cells" and len(calls) == stats.patches and set(calls) == {defaults.CELL_PATCH_POINTS}
     assert np.array_equal(threaded, plain)
+    # refined: the input's tables prepared on a thread during the network, the candidates' sources handed
+    # over, their neighbours looked up in the table; the same points as refining the candidates afterwards
+    looked_up = []
+    lookup = kernels.nearest_in_table
+    monkeypatch.setattr(kernels, "nearest_in_table", lambda *a, **k: looked_up.append(len(a[0])) or lookup(*a, **k))
+    refined, _ = pipeline.upsample_pass(points, model, 36000)
+    assert sum(looked_up) >= 2 * 36000  # both projections, and the spreading's second refresh
+    assert np.array_equal(refined, pipeline.refine_candidates(plain.copy(), points, rate=4))

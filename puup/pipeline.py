@@ -338,8 +338,9 @@ def upsample_pass(
     """
     t0 = time.perf_counter()
     r = model.rate
-    # what the refinement reads of the input alone, prepared while the tiling and the network run
-    # (onnxruntime's two threads leave a core idle often enough to take most of it)
+    # what the refinement reads of the input alone, prepared on one thread while the tiling and the network
+    # run (onnxruntime's two threads leave a core idle often enough to take most of it; on two threads of its
+    # own, or during the network alone, it slowed them more: docs/benchmarks.md)
     background = ThreadPoolExecutor(1, thread_name_prefix="puup-refine") if refine and use_kernels(r * len(points)) else None
     # in a list that the refinement empties, so that the future does not keep the 150 MB for the merge after it
     prepared = None if background is None else background.submit(
@@ -376,8 +377,8 @@ def _upsample_pass(points: np.ndarray, model: Model, n_out: int, *, batch_size: 
         if pool is not None:
             pool.shutdown()
     release = getattr(model, "release_memory", None)  # a Model's; a stand-in that runs patches may have none
-    if release is not None and refine:
-        release()  # the engine's working memory, before the refinement's peak
+    if release is not None and refine and pool is not None:
+        release()  # the engine's working memory, before a large refinement's peak (a small one's is no concern)
     if filled != len(candidates):  # every point is owned once, so this is a bug, not bad input
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")
     t_net = time.perf_counter()

@@ -269,11 +269,12 @@ def input_neighbours(points: np.ndarray, tree, *, radius_k: int, around_k: int, 
     """From one k-d tree query of ``points`` against their own tree, each point's distance to its
     ``radius_k``-th nearest other point (N,) float64 (None for radius_k 0), the indices of its
     ``around_k`` nearest other points (N, around_k) int32 (int64 past 2^31 points), nearest first
-    (a view of the table's columns 1.. when table_k > around_k), and (table_k > 0) the `NeighbourTable` of its table_k nearest points, itself included (None for
-    table_k 0). For radii and around, the point itself, at distance 0, is not counted. `refine_candidates`
+    (a view of the table's columns 1.. when table_k > around_k), and (table_k > 0) the
+    `NeighbourTable` of its table_k nearest points, itself included (None for table_k 0). For
+    radii and around, the point itself, at distance 0, is not counted. `refine_candidates`
     queries them once for the spreading's density (`spread_points`'s radii), the clamp's regions
-    (`clamp_to_inputs`'s around) and the projections' table (`project_to_surface`'s table), where each
-    step used to query its own."""
+    (`clamp_to_inputs`'s around) and the table (`project_to_surface`'s and `spread_points`'s),
+    where each step used to query its own."""
     k = max(radius_k, around_k, table_k - 1)
     radii = np.empty(len(points), np.float64) if radius_k > 0 else None
     table = NeighbourTable(_index_array(len(points), len(points), table_k), np.empty(len(points))) if table_k > 0 else None
@@ -765,9 +766,10 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     input each candidate came from (the pipeline's: output row j * P + i of a patch comes from its
     point i). Where the compiled kernels run, the inputs' `NeighbourTable` is queried with their
     other neighbours, and each projection looks its candidates' 10 nearest inputs up in it, from
-    the sources and then from each candidate's nearest input (`project_to_surface`'s seeds), instead
-    of querying the tree for all of them (4M candidates from 1M points: 15.8 -> 13.7 s, medians of
-    three alternating runs; the result identical). inputs: `prepare_refinement` of these ``points``
+    the sources and then from each candidate's nearest input (`project_to_surface`'s seeds), and the
+    spreading finds the candidates' own neighbours through it (`spread_points`'s table), instead of
+    querying trees for all of them: the 1M x4 pipeline's refinement 17.3 -> 11.0 s (medians of six
+    alternating runs; the result identical). inputs: `prepare_refinement` of these ``points``
     for M candidates and this ``spread``, when the caller prepared it (None: prepared here).
     Returns (M, 3) float64 in the candidates' order (``candidates`` itself when overwrite and
     spread is 0).

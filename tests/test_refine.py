@@ -559,6 +559,13 @@ def test_refine_candidates_given_their_sources_gives_the_same_result(monkeypatch
     given, buffer = candidates.copy(), sources.copy()
     assert_close(R.refine_candidates(given, points, rate=4, spread=spread, sources=buffer, overwrite=True), refined, atol=0)
     assert not np.array_equal(buffer, sources) and buffer.min() >= 0 and buffer.max() < 3000
+    # the input's part prepared beforehand (the pipeline's background thread) gives the same; for other points, an error
+    inputs = R.prepare_refinement(points, count=12000, spread=spread)
+    assert_close(R.refine_candidates(candidates, points, rate=4, spread=spread, sources=sources, inputs=inputs), refined, atol=0)
+    with pytest.raises(ValueError, match=r"inputs were prepared for other points, or for 12000 candidates and spread"):
+        R.refine_candidates(candidates, points + 1e-3, rate=4, spread=spread, inputs=inputs)
+    with pytest.raises(ValueError, match=r"or for 12000 candidates and spread \d instead of 11999 and"):
+        R.refine_candidates(candidates[:-1], points, rate=4, spread=spread, inputs=inputs)
     with pytest.raises(ValueError, match=r"sources must be an integer array of shape \(12000,\), got float64 \(12000,\)"):
         R.refine_candidates(candidates, points, rate=4, sources=sources.astype(float))
     with pytest.raises(ValueError, match=r"sources must index the 3000 points, got values in \[0, 3000\]"):

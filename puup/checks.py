@@ -64,6 +64,14 @@ def check_points(
     return points
 
 
+def check_indices(idx: np.ndarray, n: int, name: str) -> None:
+    """Raise ValueError unless every entry of the integer array ``idx`` indexes ``n`` points
+    (the compiled loops of puup.kernels do not bounds-check: an index outside [0, n) would read
+    other memory)."""
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise ValueError(f"{name} must index the {n} points, got values in [{idx.min()}, {idx.max()}]")
+
+
 def check_mesh(
     vertices,
     faces,

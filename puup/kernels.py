@@ -21,6 +21,7 @@ import numba
 import numpy as np
 
 from puup import defaults
+from puup.checks import check_indices
 
 _MIN_RADIUS = defaults.MIN_PATCH_RADIUS
 # Ridge added to the quadric fit's normal equations: a collinear neighbourhood stays solvable
@@ -30,12 +31,6 @@ _RIDGE = 1e-9
 # squared) means a repeated smallest eigenvalue: the frame falls back to numpy's eigh.
 _WEAK_CROSS = 1e-6
 _SURE = 1.0 - defaults.NEAREST_MARGIN  # `nearest_among`: see defaults.NEAREST_MARGIN
-
-
-def _check_indices(idx: np.ndarray, n: int, name: str) -> None:
-    """The compiled loops do not bounds-check: an index outside [0, n) would read other memory."""
-    if idx.size and (idx.min() < 0 or idx.max() >= n):
-        raise ValueError(f"{name} must index the {n} points, got values in [{idx.min()}, {idx.max()}]")
 
 
 @numba.njit(cache=True, nogil=True)
@@ -233,7 +228,7 @@ def project_onto_quadrics(queries: np.ndarray, points: np.ndarray, idx: np.ndarr
     if q.ndim != 2 or q.shape[1] != 3 or idx.shape != dist.shape or idx.ndim != 2 or idx.shape[0] != len(q) or idx.shape[1] < 6:
         raise ValueError(f"queries (M, 3), idx and dist (M, k >= 6) expected, got {q.shape}, {idx.shape}, {dist.shape}")
     points = np.ascontiguousarray(points, np.float64)
-    _check_indices(idx, len(points), "idx")
+    check_indices(idx, len(points), "idx")
     out = np.empty_like(q)
     if len(q):
         _project(q, points, idx, dist, float(max_move), float(max_residual),
@@ -271,7 +266,7 @@ def spread_step(points: np.ndarray, lo: int, idx: np.ndarray, target: np.ndarray
     if points.ndim != 2 or points.shape[1] != 3 or idx.ndim != 2 or target.shape != (len(idx),) or not 0 <= lo <= len(points) - len(idx):
         raise ValueError(f"points (M, 3), idx (R, k), target (R,) with lo + R <= M expected, got {points.shape}, "
                          f"{idx.shape}, {target.shape}, lo={lo}")
-    _check_indices(idx, len(points), "idx")
+    check_indices(idx, len(points), "idx")
     new = np.empty((len(idx), 3), np.float64)
     _spring(points, int(lo), idx, target, float(step), new)
     return new
@@ -296,7 +291,7 @@ def bucket_by(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     keys = np.ascontiguousarray(keys)
     if keys.ndim != 1:
         raise ValueError(f"keys must be (M,), got {keys.shape}")
-    _check_indices(keys, n, "keys")
+    check_indices(keys, n, "keys")
     small = len(keys) < 2**31
     starts = np.zeros(n + 1, np.int32 if small else np.int64)
     members = np.empty(len(keys), np.int32 if small else np.int64)
@@ -321,19 +316,7 @@ def _neighbours_in_buckets(grouped, members, starts, inputs, table, reach, first
                     if t == tq:
                         continue
                     dx, dy, dz = grouped[t, 0] - qx, grouped[t, 1] - qy, grouped[t, 2] - qz
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if n == k and d2 >= d2s[k - 1]:
-                        continue
-                    pos = n if n < k else k - 1
-                    while pos > 0 and d2s[pos - 1] > d2:
-                        if pos < k:
-                            d2s[pos] = d2s[pos - 1]
-                            rows[pos] = rows[pos - 1]
-                        pos -= 1
-                    d2s[pos] = d2
-                    rows[pos] = members[t]
-                    if n < k:
-                        n += 1
+                    n = _keep_nearest(d2s, rows, n, dx * dx + dy * dy + dz * dz, members[t])
             m = members[tq]
             for j in range(n):
                 idx[m, j] = rows[j]
@@ -408,8 +391,8 @@ def clamp_offsets(queries: np.ndarray, points: np.ndarray, nearest: np.ndarray, 
     if q.ndim != 2 or q.shape[1] != 3 or nearest.shape != (len(q),) or around.ndim != 2 or len(around) != len(points):
         raise ValueError(f"queries (M, 3), nearest (M,), around (N, k) for points (N, 3) expected, got {q.shape}, "
                          f"{nearest.shape}, {around.shape}, {points.shape}")
-    _check_indices(nearest, len(points), "nearest")
-    _check_indices(around[nearest], len(points), "around")  # the rows this call reads: O(M k), not O(N k) per chunk
+    check_indices(nearest, len(points), "nearest")
+    check_indices(around[nearest], len(points), "around")  # the rows this call reads: O(M k), not O(N k) per chunk
     out = np.empty_like(q)
     _clamp(q, points, nearest, around, out)
     return out
@@ -439,10 +422,27 @@ def nearest_among(moved: np.ndarray, queries: np.ndarray, points: np.ndarray, id
         raise ValueError(f"moved and queries (M, 3), idx and dist (M, k) expected, got {moved.shape}, {queries.shape}, "
                          f"{idx.shape}, {dist.shape}")
     points = np.ascontiguousarray(points, np.float64)
-    _check_indices(idx, len(points), "idx")
+    check_indices(idx, len(points), "idx")
     out = np.empty(len(moved), np.int64)
     _nearest_among(moved, queries, points, idx, dist, out)
     return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _keep_nearest(d2s, rows, n, d2, row):  # pragma: no cover - compiled
+    """Insert (d2, row) into the n nearest kept so far in d2s and rows (sorted, at most len(d2s)),
+    after those at an equal distance; returns how many are kept now."""
+    k = len(d2s)
+    if n == k and d2 >= d2s[k - 1]:
+        return n
+    pos = min(n, k - 1)
+    while pos > 0 and d2s[pos - 1] > d2:
+        d2s[pos] = d2s[pos - 1]
+        rows[pos] = rows[pos - 1]
+        pos -= 1
+    d2s[pos] = d2
+    rows[pos] = row
+    return min(n + 1, k)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -468,21 +468,9 @@ def _nearest_in_table(q, points, seeds, table, reach, hops, out_d, out_i, sure):
             if best_d2 >= dx * dx + dy * dy + dz * dz:
                 break
             s = best  # a nearer point than the seed: its row holds the query's neighbours more surely
-        n = 0  # the k smallest of d2s, sorted by insertion (equal distances keep the row's order)
+        n = 0  # the k smallest of d2s, in the row's order where equal
         for j in range(width):
-            d2 = d2s[j]
-            if n == k and d2 >= out_d[m, k - 1]:
-                continue
-            pos = n if n < k else k - 1
-            while pos > 0 and out_d[m, pos - 1] > d2:
-                if pos < k:
-                    out_d[m, pos] = out_d[m, pos - 1]
-                    out_i[m, pos] = out_i[m, pos - 1]
-                pos -= 1
-            out_d[m, pos] = d2
-            out_i[m, pos] = table[s, j]
-            if n < k:
-                n += 1
+            n = _keep_nearest(out_d[m], out_i[m], n, d2s[j], table[s, j])
         for j in range(k):
             out_d[m, j] = math.sqrt(out_d[m, j])
         dx, dy, dz = points[s, 0] - qx, points[s, 1] - qy, points[s, 2] - qz
@@ -506,7 +494,7 @@ def nearest_in_table(queries: np.ndarray, points: np.ndarray, seeds: np.ndarray,
     False the k are only the row's nearest (the caller asks the tree). The distances are the
     k-d tree's to the bit (the same sums, in the same order); equally distant points may come
     in another order than the tree's. table_checked: the caller made the table from a k-d tree
-    of ``points`` (`refine.neighbour_table`) and calls this once per chunk of queries, so the
+    of ``points`` (`refine.input_neighbours`) and calls this once per chunk of queries, so the
     table's N x w indices are not bounds-checked on every call (the seeds always are).
     """
     q = np.ascontiguousarray(queries, np.float64)
@@ -516,9 +504,9 @@ def nearest_in_table(queries: np.ndarray, points: np.ndarray, seeds: np.ndarray,
             or reach.shape != (len(points),) or not 1 <= k <= table.shape[1]):
         raise ValueError(f"queries (M, 3), seeds (M,), table (N, w >= k), reach (N,) for points (N, 3) and k >= 1 expected, "
                          f"got {q.shape}, {seeds.shape}, {table.shape}, {reach.shape}, {points.shape}, k={k}")
-    _check_indices(seeds, len(points), "seeds")
+    check_indices(seeds, len(points), "seeds")
     if not table_checked:
-        _check_indices(table, len(points), "table")
+        check_indices(table, len(points), "table")
     dist = np.empty((len(q), k), np.float64)
     idx = np.empty((len(q), k), np.int64)
     sure = np.empty(len(q), np.bool_)

@@ -259,15 +259,6 @@ def prepare_patches(points: np.ndarray, rows: np.ndarray, tiles: PassTiles, *, p
     return NetworkBatch(np.stack([p[o] for p, o in zip(norm.points, orders)]), orders, norm.centres, norm.scales)
 
 
-class _Done(NamedTuple):
-    """A result already computed, read like a future's."""
-
-    value: object
-
-    def result(self):
-        return self.value
-
-
 def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, sources: np.ndarray,
                  batch_size: int, pool, on_batch: Callable[[int, int], None] | None) -> int:
     """The network over every patch of ``plan``, ``batch_size`` at a time (`prepare_patches` with
@@ -275,38 +266,31 @@ def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: 
     came from into ``sources``; returns how many rows it wrote. With a pool, the next batch is
     prepared on a thread of its own while the model runs this one: onnxruntime's two threads leave
     a core idle often enough that 600 cell patches took 21.5-22.2 s instead of 22.4-24.4 s."""
+    total, r, filled = len(plan.tiles.patches), model.rate, 0
     ahead = None if pool is None else ThreadPoolExecutor(1, thread_name_prefix="puup-prepare")
+
+    def prepare(lo: int) -> tuple[np.ndarray, NetworkBatch]:
+        rows = plan.tiles.patches[lo : lo + batch_size]
+        return rows, prepare_patches(points, rows, plan, pool=pool)
+
     try:
-        return _run_batches(points, model, plan, candidates, sources, batch_size, pool, ahead, on_batch)
+        pending = ahead.submit(prepare, 0) if ahead is not None and total else None
+        for lo in range(0, total, batch_size):
+            rows, batch = prepare(lo) if pending is None else pending.result()
+            following = lo + batch_size
+            pending = ahead.submit(prepare, following) if ahead is not None and following < total else None
+            out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
+            # output row j * P + i comes from ordered input i; keep the rows of owned points
+            keep = np.stack([np.tile(plan.owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
+            kept = out[keep]
+            candidates[filled : filled + len(kept)] = kept
+            sources[filled : filled + len(kept)] = np.stack([np.tile(rows[k][o], r) for k, o in enumerate(batch.orders)])[keep]
+            filled += len(kept)
+            if on_batch is not None:
+                on_batch(min(following, total), total)
     finally:
         if ahead is not None:
             ahead.shutdown(cancel_futures=True)
-
-
-def _run_batches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, sources: np.ndarray,
-                 batch_size: int, pool, ahead, on_batch: Callable[[int, int], None] | None) -> int:
-    """`_run_patches`'s loop; ahead: None, or an executor that prepares the next batch meanwhile."""
-    total, r, filled = len(plan.tiles.patches), model.rate, 0
-
-    def prepared(lo: int):
-        rows = plan.tiles.patches[lo : lo + batch_size]
-        if ahead is None:
-            return _Done((rows, prepare_patches(points, rows, plan, pool=pool)))
-        return ahead.submit(lambda: (rows, prepare_patches(points, rows, plan, pool=pool)))
-
-    pending = prepared(0) if total else None
-    for lo in range(0, total, batch_size):
-        rows, batch = pending.result()
-        pending = prepared(lo + batch_size) if lo + batch_size < total else None
-        out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
-        # output row j * P + i comes from ordered input i; keep the rows of owned points
-        keep = np.stack([np.tile(plan.owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
-        kept = out[keep]
-        candidates[filled : filled + len(kept)] = kept
-        sources[filled : filled + len(kept)] = np.stack([np.tile(rows[k][o], r) for k, o in enumerate(batch.orders)])[keep]
-        filled += len(kept)
-        if on_batch is not None:
-            on_batch(min(lo + batch_size, total), total)
     return filled
 
 

@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from puup import defaults
-from puup.checks import check_points
+from puup.checks import check_indices, check_points
 
 
 def _normal_frames(cov: np.ndarray) -> np.ndarray:
@@ -224,12 +224,6 @@ def _nearest_after_move(moved: np.ndarray, queries: np.ndarray, points: np.ndarr
     return found
 
 
-def _check_index_values(idx: np.ndarray, n: int, name: str) -> None:
-    """ValueError unless every entry of the integer array ``idx`` indexes ``n`` points."""
-    if idx.size and (idx.min() < 0 or idx.max() >= n):
-        raise ValueError(f"{name} must index the {n} points, got values in [{idx.min()}, {idx.max()}]")
-
-
 def _check_table(table: NeighbourTable, n: int, k: int) -> None:
     """ValueError unless ``table`` is a `NeighbourTable` of ``n`` points with rows of at least ``k``
     valid indices: checked once per step, so its chunks' lookups need not check it again."""
@@ -238,7 +232,7 @@ def _check_table(table: NeighbourTable, n: int, k: int) -> None:
         raise ValueError(f"table.idx must be an integer array of shape ({n}, >= {k}), got "
                          f"{getattr(idx, 'dtype', type(idx).__name__)} {getattr(idx, 'shape', '')}")
     _check_given(reach, (n,), "table.reach", "f")
-    _check_index_values(idx, n, "table.idx")
+    check_indices(idx, n, "table.idx")
 
 
 def _index_array(n: int, *shape: int) -> np.ndarray:
@@ -351,7 +345,7 @@ def project_to_surface(
         raise ValueError("give both seeds and table, or neither")
     if table is not None:
         _check_table(table, len(points), int(k))
-        _check_index_values(seeds, len(points), "seeds")
+        check_indices(seeds, len(points), "seeds")
     tree = _input_tree(points, tree)
     compiled = use_kernels(len(queries))
     if compiled:
@@ -361,11 +355,7 @@ def project_to_surface(
     def project_chunk(lo: int) -> None:
         q = np.asarray(queries[lo : lo + chunk], np.float64)
         if looked_up:
-            d, i, sure = kernels.nearest_in_table(q, points, seeds[lo : lo + chunk], table.idx, table.reach, int(k),
-                                                  table_checked=True)
-            unsure = ~sure
-            if unsure.any():
-                d[unsure], i[unsure] = tree.query(q[unsure], k=int(k), workers=1)
+            d, i = _nearest_via_table(q, points, seeds[lo : lo + chunk], table, tree, int(k))
         else:
             d, i = tree.query(q, k=int(k), workers=1)
         moved = _project_rows(q, points, i, d, compiled, max_move=max_move, max_residual=max_residual)
@@ -511,7 +501,7 @@ def spread_points(
     bucketed = compiled and table is not None and nearest is not None
     if bucketed:
         _check_table(table, len(points), 1)
-        _check_index_values(nearest, len(points), "nearest")
+        check_indices(nearest, len(points), "nearest")
     target = _local_spacing(out, points, tree, rate=rate, spacing=spacing, k=density_k, chunk=chunk,
                             workers=workers, radii=radii, nearest=nearest)
     idx = _index_array(len(out), len(out), k)  # 96 MB, not 192, at 4M points
@@ -546,22 +536,31 @@ def spread_points(
     return out
 
 
+def _nearest_via_table(q: np.ndarray, points: np.ndarray, seeds: np.ndarray, table: NeighbourTable, tree,
+                       k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest points of queries q (C, 3), exact: `kernels.nearest_in_table` from ``seeds``
+    (a table `_check_table` has checked), and the tree for the queries it leaves unsure. Returns
+    dist and idx (C, k), sorted."""
+    from puup import kernels
+
+    d, i, sure = kernels.nearest_in_table(q, points, seeds, table.idx, table.reach, k, table_checked=True)
+    if not sure.all():
+        unsure = ~sure
+        td, ti = tree.query(q[unsure], k=k, workers=1)
+        d[unsure], i[unsure] = td.reshape(-1, k), ti.reshape(-1, k)
+    return d, i
+
+
 def _nearest_again(queries: np.ndarray, points: np.ndarray, tree, seeds: np.ndarray, out: np.ndarray | None,
                    table: NeighbourTable, chunk: int, workers: int) -> np.ndarray:
     """Each query's nearest input (M,), exact, from ``seeds`` (an input near each: where it was
     nearest before a move) through `kernels.nearest_in_table`, and the tree where that is unsure;
     written into ``out`` (may be ``seeds``: each chunk reads its seeds first) or a new array."""
-    from puup import kernels
-
     out = _index_array(len(points), len(queries)) if out is None else out
 
     def chunk_work(lo: int) -> None:
-        q = queries[lo : lo + chunk]
-        _, i, sure = kernels.nearest_in_table(q, points, seeds[lo : lo + chunk], table.idx, table.reach, 1, table_checked=True)
-        found = i[:, 0]
-        if not sure.all():
-            found[~sure] = tree.query(q[~sure], k=1, workers=1)[1]
-        out[lo : lo + chunk] = found
+        _, i = _nearest_via_table(queries[lo : lo + chunk], points, seeds[lo : lo + chunk], table, tree, 1)
+        out[lo : lo + chunk] = i[:, 0]
 
     _run_in_chunks(chunk_work, len(queries), chunk, workers)
     return out
@@ -778,7 +777,7 @@ def refine_candidates(candidates: np.ndarray, points: np.ndarray, *, rate: float
     check_points(points)
     _check_given(sources, (len(candidates),), "sources", "i")
     if sources is not None:
-        _check_index_values(sources, len(points), "sources")
+        check_indices(sources, len(points), "sources")
     if inputs is None:
         inputs = prepare_refinement(points, count=len(candidates), spread=spread, workers=workers)
     elif (len(inputs.points) != len(points) or inputs.count != len(candidates) or inputs.spread != spread

@@ -17,6 +17,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from importlib.util import find_spec
 
 import numpy as np
 
@@ -36,16 +37,20 @@ ENGINE_COMPARE_PATCHES = 64
 EXAMPLE_SCAN = ROOT / "examples" / "milk.pcd"
 
 
-def count_macs(net: dict) -> int:
+def count_macs(net: dict, distinct: list[float] | None = None) -> int:
     """Multiply-accumulates of one patch through the PU-Net described by `net` (metadata), as the
     exported graph computes them: a level with input features runs its first layer's feature
     part once per point of the level below (on ``[0, 0, 0, f_j]``, training/network.py,
-    SetAbstraction.forward) and its xyz part on each grouped offset; 1.00 GFLOP per 256-point
-    patch at the paper's sizes, against 1.22 for every layer on every grouped row."""
+    SetAbstraction.forward) and its xyz part and the rest of its MLP on each grouped slot it
+    keeps; 1.00 GFLOP per 256-point patch at the paper's sizes with every slot kept, against
+    1.22 for every layer on every grouped row. distinct: per level, the share of the slots the
+    graph keeps (the distinct points of each ball, `distinct_fractions`); None: all of them."""
     n, r = net["num_points"], net["rate"]
     pts = [n // d for d in net["level_divisors"]]
     macs, cin, below = 0, 0, n
-    for s, k, widths in zip(pts, net["nsample"], net["mlps"]):
+    shares = distinct if distinct is not None else [1.0] * len(pts)
+    for s, k, widths, share in zip(pts, net["nsample"], net["mlps"], shares):
+        k = k * share  # the slots the MLP runs on, per centroid
         w0 = widths[0]
         macs += below * (cin + 3) * w0 + s * k * 3 * w0 if cin else s * k * 3 * w0
         c = w0
@@ -54,6 +59,7 @@ def count_macs(net: dict) -> int:
             c = w
         cin, below = widths[-1], s
     c = net["feature_channels"]
+    macs = int(round(macs))
     macs += sum(s * w[-1] * c for s, w in zip(pts[1:], net["mlps"][1:]))
     concat = c * len(net["mlps"]) + 3
     e1, e2 = net["expansion"]
@@ -63,6 +69,22 @@ def count_macs(net: dict) -> int:
         macs += r * n * c * w
         c = w
     return macs
+
+
+def distinct_fractions(patches: np.ndarray, net: dict) -> list[float]:
+    """Per set-abstraction level, the share of its ball-query slots the exported graph runs the
+    MLP on for these normalised patches ``(B, N, 3)``: each centroid's distinct points within
+    the radius, at most nsample, at least itself (a padded slot repeats slot 0 and is skipped:
+    training/network.py, SetAbstraction.forward)."""
+    n = patches.shape[1]
+    shares, searched = [], 1
+    for kept, radius, k in zip(net["level_divisors"], net["radii"], net["nsample"]):
+        points, centroids = patches[:, : n // searched], patches[:, : n // kept]
+        d2 = (centroids**2).sum(-1)[:, :, None] + (points**2).sum(-1)[:, None, :] - 2 * centroids @ points.transpose(0, 2, 1)
+        inside = np.minimum((d2 <= radius * radius).sum(-1), k).clip(min=1)
+        shares.append(float(inside.mean() / k))
+        searched = kept
+    return shares
 
 
 def matmul_peak_gflops(sizes: tuple[int, ...] = (2048, 4096)) -> float:
@@ -110,12 +132,13 @@ def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | N
     runners = {"ort": model.run}
     if int8_path is not None and int8_path.is_file():
         runners["int8"] = Model(int8_path).run
-    if checkpoint is not None:
+    if checkpoint is not None or find_spec("torch") is not None:
         import torch
 
-        from export.onnx_export import load_checkpoint_model
+        from export.onnx_export import load_checkpoint_model, load_onnx_model
 
-        net, _ = load_checkpoint_model(checkpoint)
+        # the checkpoint, or the file's own weights (the same network: `python -m export --from-onnx`)
+        net = load_checkpoint_model(checkpoint)[0] if checkpoint is not None else load_onnx_model(model_path)[0]
         xt = torch.from_numpy(x)
 
         def run_torch(_):
@@ -125,7 +148,10 @@ def time_networks(model_path: Path, checkpoint: Path | None, int8_path: Path | N
         runners["torch"] = run_torch
     times = {name: _time_block(lambda f=f: f(x)) for name, f in runners.items()}
     out = {f"{k}_ms_per_patch": statistics.median(v) / BATCH * 1e3 for k, v in times.items()}
-    out["macs"] = count_macs(model.info.metadata["network"])
+    network = model.info.metadata["network"]
+    out["distinct"] = distinct_fractions(x, network)
+    out["macs"] = count_macs(network, out["distinct"])
+    out["dense_macs"] = count_macs(network)
     return out
 
 
@@ -204,6 +230,7 @@ def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, r
     ref = Model(model_path)
     x = scan_patches(EXAMPLE_SCAN, ref, None if cells else ENGINE_COMPARE_PATCHES, cells=cells)
     batch_size = cell_batch_size(BATCH, ref) if cells else BATCH
+    shares = distinct_fractions(x, ref.info.metadata["network"])
     rows = [{"engine": "onnxruntime fp32", "run": ref.run, "note": "reference (the default)"}]
     if int8_path.is_file():
         rows.append({"engine": "onnxruntime int8", "run": Model(int8_path).run, "note": "--precision int8", "int8": True})
@@ -238,7 +265,7 @@ def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, r
             row["times"] += _time_block(lambda f=row["run"]: f(batch), repeats)
     for row in rows:
         row["ms_per_patch"] = statistics.median(row.pop("times")) / batch_size * 1e3
-        row["patch_points"], row["batch"] = int(x.shape[1]), batch_size
+        row["patch_points"], row["batch"], row["distinct"] = int(x.shape[1]), batch_size, shares
         del row["run"]
     return rows
 
@@ -252,13 +279,14 @@ def print_engine_table(model_path: Path, int8_path: Path, *, repeats: int, round
     from puup.model import Model
 
     info = Model(model_path, probe=False)
-    gflop_per_point = 2 * count_macs(info.info.metadata["network"]) / 1e9 / info.patch_size
+    net = info.info.metadata["network"]
     for cells in (False, True):
         start = os.getloadavg()
         rows = time_engines(model_path, int8_path, repeats=repeats, rounds=rounds, cells=cells)
         end = os.getloadavg()
-        width, batch = rows[0]["patch_points"], rows[0]["batch"]
-        gflop = gflop_per_point * width
+        width, batch, shares = rows[0]["patch_points"], rows[0]["batch"], rows[0]["distinct"]
+        gflop = 2 * count_macs({**net, "num_points": width}, shares) / 1e9
+        dense = 2 * count_macs({**net, "num_points": width}) / 1e9
         print(f"load average (1, 5, 15 min) at the start: {start[0]:.2f} {start[1]:.2f} {start[2]:.2f}; "
               f"at the end: {end[0]:.2f} {end[1]:.2f} {end[2]:.2f} ({os.cpu_count()} cores)\n")
         kind = "cell patches" if cells else "ball patches"
@@ -286,13 +314,13 @@ def print_engine_table(model_path: Path, int8_path: Path, *, repeats: int, round
             print(f"onnxruntime int8 speed-up, this run: {ort / q:.2f}x onnxruntime fp32")
         print(f"\n{batch}-patch batches of {EXAMPLE_SCAN.name}; medians of {rounds} rounds x {repeats} calls, all cores; "
               f"differences over {rows[0]['rows'] // (width * info.rate)} patches; GFLOP/s from the fp32 network's "
-              "multiply-adds in every row.\n")
+              f"multiply-adds in every row: {gflop:.2f} GFLOP per patch, the MLPs on the distinct slots of each ball "
+              f"({', '.join(f'{100 * v:.0f}%' for v in shares)} of the four levels' slots on these patches; "
+              f"{dense:.2f} GFLOP with every slot).\n")
 
 
 def _has_mixed_bf16() -> bool:
     """Whether `--precision bf16` runs here: openvino installed, on a CPU with bfloat16 instructions."""
-    from importlib.util import find_spec
-
     if find_spec("openvino") is None:
         return False
     from puup.model import openvino_has_bf16
@@ -366,7 +394,7 @@ def small_files_table() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", type=Path, default=None)
-    parser.add_argument("--checkpoint", type=Path, default=None, help="torch checkpoint of the same model, for the eager ratio")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="torch checkpoint of the same model, for the eager ratio [default: the model file's own weights, when torch is installed]")
     parser.add_argument("--sizes", default="100000,1000000")
     parser.add_argument("--sweep", action="store_true", help="also time batch sizes, optimisation levels and threads")
     parser.add_argument("--iters2-max", type=int, default=200_000, help="largest input also run with --iters 2 (x16)")
@@ -395,6 +423,8 @@ def main() -> None:
     for name, rate in reduced_precision_peaks().items():
         print(f"matmul peak ({name}, torch 2048^2, {os.cpu_count()} cores): {rate:.0f} {'GOP' if name == 'int8' else 'GFLOP'}/s")
     print()
+    print(f"ball patches of {BATCH}: the MLPs run on {', '.join(f'{100 * v:.0f}%' for v in net['distinct'])} of the four "
+          f"levels' slots (the distinct points of each ball); {2 * net['dense_macs'] / 1e9:.2f} GFLOP per patch with every slot\n")
     print("| network, batch of 8 | ms / patch | GFLOP / patch | GFLOP/s | % of matmul peak |")
     print("|---|---|---|---|---|")
     print(f"| onnxruntime | {net['ort_ms_per_patch']:.1f} | {gflop:.2f} | {ort_rate:.0f} | {100 * ort_rate / peak:.0f}% |")

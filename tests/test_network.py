@@ -36,6 +36,37 @@ def test_set_abstraction_runs_its_first_layer_per_point_as_the_grouped_form_does
         torch.testing.assert_close(fast, model(x), rtol=0, atol=1e-5)  # measured 1.2e-7 on the bundled weights
 
 
+def test_set_abstraction_pools_only_distinct_slots_as_the_grouped_form_pools_all():
+    """Balls with every slot padded (isolated points), none padded (a tight cluster) and a mix:
+    values and gradients equal the grouped form's, which runs the MLP on every slot (in float64,
+    where the two orders of summation agree to 1e-14; float32 gradients of ~40 differ by 3e-5)."""
+    from training.network import SetAbstraction
+
+    torch.manual_seed(2)
+    level = SetAbstraction(divisor=2, radius=0.1, nsample=8, in_channels=5, widths=(16, 32)).double()
+    far = torch.linspace(-1, 1, 24).unsqueeze(1) * torch.tensor([[1.0, 0.3, -0.5]])  # spacing > radius: padding only
+    tight = 0.01 * torch.randn(24, 3) + torch.tensor([0.5, -0.5, 0.2])  # 24 within 0.1 of each other: no padding
+    xyz = torch.stack([torch.cat([far, tight])[torch.randperm(48)], torch.cat([far[:12], tight, 0.01 * torch.randn(12, 3)])])
+    xyz, features = xyz.double(), torch.randn(2, 48, 5, dtype=torch.float64)
+    from training.ops import ball_query
+
+    idx = ball_query(xyz, xyz[:, :24], 0.1, 8)
+    padded = (idx[..., 1:] == idx[..., :1]).float().mean()
+    assert 0.2 < float(padded) < 0.8  # both kinds of ball are there
+    inputs = [t.clone().requires_grad_() for t in (xyz, features)]
+    got = level(*inputs)[1]
+    got.square().sum().backward()
+    grads = [t.grad for t in inputs]
+    inputs = [t.clone().requires_grad_() for t in (xyz, features)]
+    want = level.forward_grouped(*inputs)[1]
+    want.square().sum().backward()
+    assert got.shape == want.shape == (2, 24, 32)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    for g, w in zip(grads, (t.grad for t in inputs)):
+        assert float(w.abs().max()) > 1
+        torch.testing.assert_close(g, w, rtol=0, atol=1e-11)
+
+
 @pytest.mark.parametrize("change", [{}, {"nsample": (16, 32, 8, 16)}, {"level_divisors": (2, 4, 8, 16)}, {"aggregation": "last"}])
 def test_features_from_one_distance_matrix_equal_each_levels_own_queries(change):
     import dataclasses

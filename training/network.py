@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from training.config import NetworkConfig
-from training.ops import ball_query, gather_points, group_points, nearest_k, square_distance, three_interpolate, within_radius
+from training.ops import ball_query, group_points, nearest_k, square_distance, three_interpolate, within_radius
 
 # Smallest patch extent the xyz channel is divided by (a patch of coincident points).
 MIN_EXTENT = 1e-6
@@ -83,31 +83,56 @@ class SetAbstraction(nn.Module):
         idx: the (B, S, nsample) ball query of the centroids in xyz when the caller has it
         (PUNet.features, from one distance matrix for every level); None: computed here.
 
-        The MLP's first layer on a grouped row ``[x_j - c, f_j]`` is ``W_f f_j + b + W_xyz (x_j - c)``.
-        Its feature part runs once per point (N rows) and the groups gather it, instead of
-        running on all S x nsample grouped rows (`forward_grouped`, the textbook form: the same
-        function, equal to 2e-7 in float32); at the paper's sizes that is 18 % fewer
-        multiply-adds, and onnxruntime runs a patch 1.16x (1,024 points) to 1.25x (256) faster. The
-        xyz part stays on the relative offsets, added in the same Gemm: computed on absolute
-        xyz (the whole layer per point, minus ``W_xyz c`` per centroid; 1.21x) the bf16 copy
-        rounds two large terms whose difference is the offset, and its errors tripled (mean
-        0.0005-0.0011 against 0.00016, patch radius 1). The first level has no features: grouped.
+        The same function as `forward_grouped` (the textbook form), computed on fewer rows:
+
+        - **Only the distinct points of each ball go through the MLP.** A ball query pads the
+          slots past its last point within the radius with its nearest point (`within_radius`),
+          so a padded slot is a copy of slot 0, and a copy changes no max-pool. Each centroid's
+          distinct slots (slot 0 and every slot whose point differs from slot 0's) are gathered
+          into one list, the MLP runs on it, and each slot then reads its row of the list (a
+          padded one, slot 0's row) before the max-pool. On the bundled model's 1,024-point cell
+          patches (the example scan's 18) 91 %, 67 %, 38 % and 36 % of the four levels' slots are
+          padding; onnxruntime
+          runs a patch 1.35x faster (53.8 -> 39.9 ms) and OpenVINO 1.21x (44.0 -> 36.3 ms), with
+          outputs equal to the bit. Scattering the rows with a max (ScatterElements) instead of
+          gathering them back was 1.6x slower than the dense form in onnxruntime.
+        - **The first layer's feature part runs once per point.** The MLP's first layer on a
+          grouped row ``[x_j - c, f_j]`` is ``W_f f_j + b + W_xyz (x_j - c)``. Its feature part
+          runs on the N points and the list gathers it; at the paper's sizes that was 18 % fewer
+          multiply-adds, and 1.16x (1,024 points) to 1.25x (256) faster in onnxruntime. The xyz
+          part stays on the relative offsets, added in the same Gemm: computed on absolute xyz
+          (the whole layer per point, minus ``W_xyz c`` per centroid; 1.21x) the bf16 copy rounds
+          two large terms whose difference is the offset, and its errors tripled (mean
+          0.0005-0.0011 against 0.00016, patch radius 1). The first level has no features: its
+          MLP runs on the offsets.
         """
-        if features is None:
-            return self.forward_grouped(xyz, features, idx)
         centroids = xyz[:, : xyz.shape[1] // self.divisor]
         if idx is None:
             idx = ball_query(xyz, centroids, self.radius, self.nsample)
-        first = self.mlp[0]
-        # (B, N, W): W_f f_j + b, through the whole weight (zeros in the xyz columns): a slice of it would be
-        # folded into a new constant by the exporter, and the file would lose `levels.N.mlp.0.weight`
-        # (read back by `python -m export --from-onnx` and `puup train --init`)
-        per_point = _pointwise(first, torch.cat([torch.zeros_like(xyz), features], dim=-1))
-        offsets = gather_points(xyz, idx) - centroids.unsqueeze(2)  # (B, S, K, 3)
-        gathered = gather_points(per_point, idx)  # (B, S, K, W)
-        # one Gemm with the gathered rows as its C operand: the add happens inside it, not as a pass of its own
-        grouped = torch.addmm(gathered.reshape(-1, gathered.shape[-1]), offsets.reshape(-1, 3), first.weight[:, :3].transpose(0, 1))
-        return centroids, _pointwise(self.mlp[1:], grouped.reshape(gathered.shape)).amax(dim=2)
+        b, s, k = idx.shape
+        # slot ids into the flattened (B * S * K) slots, and point ids into the flattened (B * N) points
+        points = idx + (torch.arange(b, device=idx.device, dtype=idx.dtype) * xyz.shape[1]).view(b, 1, 1)
+        distinct = torch.cat([torch.ones_like(points[..., :1], dtype=torch.bool), points[..., 1:] != points[..., :1]], dim=-1)
+        distinct = distinct.reshape(-1)
+        slots = torch.nonzero(distinct).squeeze(1)  # (M,), sorted: each centroid's distinct slots in a run
+        points = points.reshape(-1).index_select(0, slots)
+        owners = torch.div(slots, k, rounding_mode="floor")  # the centroid (of B * S) of each listed slot
+        offsets = xyz.reshape(-1, 3).index_select(0, points) - centroids.reshape(-1, 3).index_select(0, owners)
+        if features is None:
+            rows = _pointwise(self.mlp, offsets)
+        else:
+            first = self.mlp[0]
+            # (B, N, W): W_f f_j + b, through the whole weight (zeros in the xyz columns): a slice of it would be
+            # folded into a new constant by the exporter, and the file would lose `levels.N.mlp.0.weight`
+            # (read back by `python -m export --from-onnx` and `puup train --init`)
+            per_point = _pointwise(first, torch.cat([torch.zeros_like(xyz), features], dim=-1))
+            gathered = per_point.reshape(-1, per_point.shape[-1]).index_select(0, points)  # (M, W)
+            # one Gemm with the gathered rows as its C operand: the add happens inside it, not as a pass of its own
+            rows = _pointwise(self.mlp[1:], torch.addmm(gathered, offsets, first.weight[:, :3].transpose(0, 1)))
+        # each slot's row in the list: its own if distinct, else its slot 0's
+        row = (torch.cumsum(distinct.to(torch.int64), 0) - 1).reshape(b, s, k)
+        row = torch.where(distinct.reshape(b, s, k), row, row[..., :1])
+        return centroids, rows.index_select(0, row.reshape(-1)).reshape(b, s, k, -1).amax(dim=2)
 
     def forward_grouped(self, xyz: torch.Tensor, features: torch.Tensor | None,
                         idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -66,7 +66,13 @@ def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_
         level = root.level
         root.setLevel(logging.ERROR)  # its "consider pre-processing" advice is for image models' shape inference
         try:
-            quantize_dynamic(str(src), tmp, weight_type=QuantType.QInt8, per_channel=True, nodes_to_exclude=keep_float)
+            # weights in 7 bits (reduce_range): onnxruntime multiplies uint8 activations by int8 weights with
+            # AVX2's vpmaddubsw on CPUs without VNNI (AMD EPYC here), whose pairwise int16 sums saturate with
+            # 8-bit weights: the bundled model's copy was 6.6x further from fp32 there (mean 0.0042 against
+            # 0.00064 with uint8 weights) and a random one failed the tolerance (0.118); with 7 bits, 0.00085
+            # and 0.026. VNNI and AMX CPUs sum in int32 and never saturated; the same kernels run either way
+            quantize_dynamic(str(src), tmp, weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
+                             nodes_to_exclude=keep_float)
         finally:
             root.setLevel(level)
         proto = onnx.load(tmp)

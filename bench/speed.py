@@ -355,18 +355,36 @@ def run_upsample(src: Path, extra: list[str], patch_size: int) -> dict:
             **stages}
 
 
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags as Linux lists them (/proc/cpuinfo); empty elsewhere."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    return {flag for line in text.splitlines() if line.startswith("flags") for flag in line.split(":", 1)[1].split()}
+
+
+# CPU flags of matrix units for each reduced precision: without one, torch's products run a slow
+# reference loop (minutes for one 2048^2 product on the AMD EPYC of session 15), no peak to measure.
+PRECISION_UNITS = {"bf16": ("avx512_bf16", "amx_bf16"), "int8": ("avx512_vnni", "avx_vnni", "amx_int8")}
+
+
 def reduced_precision_peaks(size: int = 2048) -> dict:
-    """GFLOP/s (GOP/s for int8) of a size^2 matmul in bf16 and int8 through torch (oneDNN: AMX and VNNI
-    where the CPU has them), the fastest of REPEATS calls like `matmul_peak_gflops`; {} without torch."""
+    """GFLOP/s (GOP/s for int8) of a size^2 matmul in bf16 and int8 through torch (oneDNN: AMX and VNNI),
+    the fastest of REPEATS calls like `matmul_peak_gflops`, for each precision the CPU has units for
+    (PRECISION_UNITS); {} without torch."""
     try:
         import torch
     except ImportError:
         return {}
     out = {}
+    flags = cpu_flags()
     a = torch.randn(size, size)
-    runs = {"bf16": (lambda x=a.to(torch.bfloat16): x @ x)}
+    runs = {}
+    if flags & set(PRECISION_UNITS["bf16"]):
+        runs["bf16"] = lambda x=a.to(torch.bfloat16): x @ x
     q = torch.randint(-128, 127, (size, size), dtype=torch.int8)
-    if hasattr(torch, "_int_mm"):
+    if hasattr(torch, "_int_mm") and flags & set(PRECISION_UNITS["int8"]):
         runs["int8"] = lambda q=q: torch._int_mm(q, q)
     for name, run in runs.items():
         try:
@@ -420,8 +438,11 @@ def main() -> None:
     gflop = 2 * net["macs"] / 1e9
     ort_rate = gflop / (net["ort_ms_per_patch"] / 1e3)
     print(f"matmul peak (numpy float32, best of 2048^2 and 4096^2, {os.cpu_count()} cores): {peak:.0f} GFLOP/s")
-    for name, rate in reduced_precision_peaks().items():
+    reduced = reduced_precision_peaks()
+    for name, rate in reduced.items():
         print(f"matmul peak ({name}, torch 2048^2, {os.cpu_count()} cores): {rate:.0f} {'GOP' if name == 'int8' else 'GFLOP'}/s")
+    for name in PRECISION_UNITS.keys() - reduced.keys():
+        print(f"matmul peak ({name}): not measured, this CPU has no {' / '.join(PRECISION_UNITS[name])} units")
     print()
     print(f"ball patches of {BATCH}: the MLPs run on {', '.join(f'{100 * v:.0f}%' for v in net['distinct'])} of the four "
           f"levels' slots (the distinct points of each ball); {2 * net['dense_macs'] / 1e9:.2f} GFLOP per patch with every slot\n")

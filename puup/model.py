@@ -329,12 +329,19 @@ def openvino_config(threads: int | None = None, *, precision: str = "f32") -> di
     at a time, as the pipeline runs). threads: the plugin's threads [default: its own, all
     cores]; when given, threads are not pinned to cores, since several processes (Dask
     workers) with a few threads each would otherwise be pinned to the same first cores.
+
+    No runtime cache (``CPU_RUNTIME_CACHE_CAPACITY`` 0): the plugin keeps the primitives it
+    builds for each new shape, and since the set-abstraction levels run on each batch's own
+    count of distinct ball slots (training/network.py) every batch is a new shape. The cache
+    grew by 2.8 MiB per 2-patch batch (1,074 MiB after 300 batches, 2,694 MiB peak at 1M ×4)
+    and saved no time (38.7 against 39.9 ms per cell patch without it, 483 MiB flat).
     """
     import openvino as ov
     import openvino.properties as props
     import openvino.properties.hint as hints
 
-    config = {hints.inference_precision: getattr(ov.Type, precision), hints.performance_mode: hints.PerformanceMode.LATENCY}
+    config = {hints.inference_precision: getattr(ov.Type, precision), hints.performance_mode: hints.PerformanceMode.LATENCY,
+              "CPU_RUNTIME_CACHE_CAPACITY": 0}
     if threads:
         config[props.inference_num_threads] = int(threads)
         config[hints.enable_cpu_pinning] = False

@@ -90,12 +90,14 @@ class SetAbstraction(nn.Module):
           so a padded slot is a copy of slot 0, and a copy changes no max-pool. Each centroid's
           distinct slots (slot 0 and every slot whose point differs from slot 0's) are gathered
           into one list, the MLP runs on it, and each slot then reads its row of the list (a
-          padded one, slot 0's row) before the max-pool. On the bundled model's 1,024-point cell
-          patches (the example scan's 18) 91 %, 67 %, 38 % and 36 % of the four levels' slots are
-          padding; onnxruntime
-          runs a patch 1.35x faster (53.8 -> 39.9 ms) and OpenVINO 1.21x (44.0 -> 36.3 ms), with
-          outputs equal to the bit. Scattering the rows with a max (ScatterElements) instead of
-          gathering them back was 1.6x slower than the dense form in onnxruntime.
+          padded one, slot 0's row) before the max-pool. Any ``idx`` works: a repeated point
+          other than slot 0's is simply listed twice. On the bundled model's 1,024-point cell
+          patches (the example scan's 18) 91 %, 67 %, 38 % and 36 % of the four levels' slots
+          are padding; onnxruntime runs a patch 1.35-1.39x faster (53.8 -> 39.9 ms, 47.2 ->
+          34.6) and OpenVINO 1.21x (44.0 -> 36.3 ms), with outputs equal to the bit
+          (docs/benchmarks.md, "Each ball's MLP on its distinct points only"). Scattering the
+          rows with a max (ScatterElements) instead of gathering them back was slower in
+          onnxruntime than even the dense form (64.8 against 56.6 and 40.8 ms).
         - **The first layer's feature part runs once per point.** The MLP's first layer on a
           grouped row ``[x_j - c, f_j]`` is ``W_f f_j + b + W_xyz (x_j - c)``. Its feature part
           runs on the N points and the list gathers it; at the paper's sizes that was 18 % fewer

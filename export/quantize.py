@@ -1,11 +1,12 @@
 """8-bit copies of exported models: dynamic int8 quantisation of the weight matrices.
 
 onnxruntime's ``quantize_dynamic`` turns each Gemm/MatMul with constant weights into
-``DynamicQuantizeLinear`` + ``MatMulInteger``: weights stored as int8 (per output
-channel), activations quantised per batch at run time. The distance matrices of the ball
-query and kNN have no constant operand, so they stay float32 and neighbour choice is
-unchanged. On this machine's AVX-512 VNNI cores the network runs about twice as fast;
-what that costs in quality is measured by bench/upsampling.py (docs/benchmarks.md).
+``DynamicQuantizeLinear`` + ``MatMulInteger``: weights stored as int8 in 7 bits (per output
+channel; `quantize_model` says why), activations quantised per batch at run time. The
+distance matrices of the ball query and kNN have no constant operand, so they stay float32
+and neighbour choice is unchanged. The network ran 1.3-1.6x as fast on AVX-512 VNNI cores,
+1.14-1.25x on AVX2 ones; what that costs in quality is measured by bench/upsampling.py
+(docs/benchmarks.md).
 """
 
 from __future__ import annotations

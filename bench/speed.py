@@ -16,8 +16,8 @@ import os
 import statistics
 import tempfile
 import time
-from pathlib import Path
 from importlib.util import find_spec
+from pathlib import Path
 
 import numpy as np
 

@@ -41,6 +41,7 @@ def test_set_abstraction_pools_only_distinct_slots_as_the_grouped_form_pools_all
     values and gradients equal the grouped form's, which runs the MLP on every slot (in float64,
     where the two orders of summation agree to 1e-14; float32 gradients of ~40 differ by 3e-5)."""
     from training.network import SetAbstraction
+    from training.ops import ball_query
 
     torch.manual_seed(2)
     level = SetAbstraction(divisor=2, radius=0.1, nsample=8, in_channels=5, widths=(16, 32)).double()
@@ -48,8 +49,6 @@ def test_set_abstraction_pools_only_distinct_slots_as_the_grouped_form_pools_all
     tight = 0.01 * torch.randn(24, 3) + torch.tensor([0.5, -0.5, 0.2])  # 24 within 0.1 of each other: no padding
     xyz = torch.stack([torch.cat([far, tight])[torch.randperm(48)], torch.cat([far[:12], tight, 0.01 * torch.randn(12, 3)])])
     xyz, features = xyz.double(), torch.randn(2, 48, 5, dtype=torch.float64)
-    from training.ops import ball_query
-
     idx = ball_query(xyz, xyz[:, :24], 0.1, 8)
     padded = (idx[..., 1:] == idx[..., :1]).float().mean()
     assert 0.2 < float(padded) < 0.8  # both kinds of ball are there

@@ -331,10 +331,12 @@ def openvino_config(threads: int | None = None, *, precision: str = "f32") -> di
     workers) with a few threads each would otherwise be pinned to the same first cores.
 
     No runtime cache (``CPU_RUNTIME_CACHE_CAPACITY`` 0): the plugin keeps the primitives it
-    builds for each new shape, and since the set-abstraction levels run on each batch's own
-    count of distinct ball slots (training/network.py) every batch is a new shape. The cache
-    grew by 2.8 MiB per 2-patch batch (1,074 MiB after 300 batches, 2,694 MiB peak at 1M ×4)
-    and saved no time (38.7 against 39.9 ms per cell patch without it, 483 MiB flat).
+    builds for each new shape, and the set-abstraction levels run on each batch's own count
+    of distinct ball slots (training/network.py). With one shape per batch the cache grew by
+    2.8 MiB per 2-patch batch (1,074 MiB after 300 batches, 2,694 MiB peak at 1M ×4) and saved
+    no time (38.7 against 39.9 ms per cell patch without it). The counts are now padded to
+    multiples of DISTINCT_ROWS_MULTIPLE rows, a few shapes only, so the cache stays bounded
+    either way; without it a file of another kind cannot grow it either.
     """
     import openvino as ov
     import openvino.properties as props

@@ -25,6 +25,11 @@ from training.ops import ball_query, group_points, nearest_k, square_distance, t
 
 # Smallest patch extent the xyz channel is divided by (a patch of coincident points).
 MIN_EXTENT = 1e-6
+# The list of distinct ball slots a level runs its MLP on is padded to a multiple of this
+# many rows (copies of its first slot, never read back), so batches repeat a few shapes
+# (SetAbstraction.forward): OpenVINO builds its primitives per shape, and with one shape per
+# batch it held 483 instead of 253 MiB after 300 cell batches, at 38.8 instead of 32.6 ms.
+DISTINCT_ROWS_MULTIPLE = 256
 
 
 def _he_init(layer: nn.Linear) -> nn.Linear:
@@ -117,6 +122,8 @@ class SetAbstraction(nn.Module):
         distinct = torch.cat([torch.ones_like(points[..., :1], dtype=torch.bool), points[..., 1:] != points[..., :1]], dim=-1)
         distinct = distinct.reshape(-1)
         slots = torch.nonzero(distinct).squeeze(1)  # (M,), sorted: each centroid's distinct slots in a run
+        pad = (DISTINCT_ROWS_MULTIPLE - slots.shape[0] % DISTINCT_ROWS_MULTIPLE) % DISTINCT_ROWS_MULTIPLE
+        slots = torch.cat([slots, slots[:1].repeat(pad)])  # rows past M: copies of the first, never gathered
         points = points.reshape(-1).index_select(0, slots)
         owners = torch.div(slots, k, rounding_mode="floor")  # the centroid (of B * S) of each listed slot
         offsets = xyz.reshape(-1, 3).index_select(0, points) - centroids.reshape(-1, 3).index_select(0, owners)
@@ -131,7 +138,7 @@ class SetAbstraction(nn.Module):
             gathered = per_point.reshape(-1, per_point.shape[-1]).index_select(0, points)  # (M, W)
             # one Gemm with the gathered rows as its C operand: the add happens inside it, not as a pass of its own
             rows = _pointwise(self.mlp[1:], torch.addmm(gathered, offsets, first.weight[:, :3].transpose(0, 1)))
-        # each slot's row in the list: its own if distinct, else its slot 0's
+        # each slot's row in the list (of the first M): its own if distinct, else its slot 0's
         row = (torch.cumsum(distinct.to(torch.int64), 0) - 1).reshape(b, s, k)
         row = torch.where(distinct.reshape(b, s, k), row, row[..., :1])
         return centroids, rows.index_select(0, row.reshape(-1)).reshape(b, s, k, -1).amax(dim=2)

@@ -49,7 +49,7 @@ KERNEL_MIN_POINTS = 200_000
 # refine.nearest_among: a moved point's nearest input, found among its query's k nearest, is trusted only when
 # it beats the bound that makes it certain by this relative margin (rounding); else the k-d tree finds it.
 NEAREST_MARGIN = 1e-9
-# refine.neighbour_table: each input point's nearest inputs, itself included, that the projections look up
+# refine.NeighbourTable: each input point's nearest inputs, itself included, that the projections look up
 # a candidate's 10 nearest inputs in (`kernels.nearest_in_table`), where that is certain, instead of querying
 # the k-d tree. On the 1M-point cloud's 4M candidates, 25 make it certain for 93 % of them (16: 60-64 %, 33:
 # 99 %); the table costs 1M x 25 int32 (100 MB) and its query ~1 s more than the 11 the refinement queried anyway.

@@ -334,9 +334,9 @@ def openvino_config(threads: int | None = None, *, precision: str = "f32") -> di
     builds for each new shape, and the set-abstraction levels run on each batch's own count
     of distinct ball slots (training/network.py). With one shape per batch the cache grew by
     2.8 MiB per 2-patch batch (1,074 MiB after 300 batches, 2,694 MiB peak at 1M ×4) and saved
-    no time (38.7 against 39.9 ms per cell patch without it). The counts are now padded to
-    multiples of DISTINCT_ROWS_MULTIPLE rows, a few shapes only, so the cache stays bounded
-    either way; without it a file of another kind cannot grow it either.
+    little time (38.7 against 39.9 ms per cell patch without it). The counts are now padded to
+    multiples of DISTINCT_ROWS_MULTIPLE rows, a few shapes only, and the cache still took the
+    1M ×4 peak from 1,010 to 1,089 MiB (network 51.3 against 54.3 s, a noisy phase), so it stays off.
     """
     import openvino as ov
     import openvino.properties as props
@@ -638,7 +638,7 @@ class Model:
 
     def release_memory(self) -> None:
         """Give back the working memory the engine kept from its runs (the pipeline calls it after
-        a pass's last batch, before the refinement's peak): onnxruntime's arena held 106 MiB after
+        a pass's last batch, before a large refinement's peak): onnxruntime's arena held 106 MiB after
         two-patch batches of cell patches and 11 MiB after this, which runs `probe_patch` once (a
         few ms); OpenVINO's compiled parts release their intermediate buffers."""
         self.session.release_memory(probe_patch(self.patch_size))

@@ -281,10 +281,11 @@ def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: 
             pending = ahead.submit(prepare, following) if ahead is not None and following < total else None
             out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
             # output row j * P + i comes from ordered input i; keep the rows of owned points
-            keep = np.stack([np.tile(plan.owned[lo + k][o], r) for k, o in enumerate(batch.orders)])
+            order = np.stack(batch.orders)  # (b, P)
+            keep = np.tile(np.take_along_axis(plan.owned[lo : lo + len(order)], order, axis=1), r)
             kept = out[keep]
             candidates[filled : filled + len(kept)] = kept
-            sources[filled : filled + len(kept)] = np.stack([np.tile(rows[k][o], r) for k, o in enumerate(batch.orders)])[keep]
+            sources[filled : filled + len(kept)] = np.tile(np.take_along_axis(rows, order, axis=1), r)[keep]
             filled += len(kept)
             if on_batch is not None:
                 on_batch(min(following, total), total)
@@ -352,16 +353,15 @@ def _upsample_pass(points: np.ndarray, model: Model, n_out: int, *, batch_size: 
     sources = np.empty(len(candidates), np.int32 if len(points) < 2**31 else np.int64)  # the point each came from
     # where the refinement loads the compiled kernels anyway, the patches of a batch are FPS-ordered on
     # every core (1.2 ms each for a 1,024-point cell patch on one): onnxruntime waits for them
-    pool = None
-    if use_kernels(len(candidates)):
-        pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="puup-fps")
+    large = use_kernels(len(candidates))
+    pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="puup-fps") if large else None
     try:
         filled = _run_patches(points, model, plan, candidates, sources, batch_size, pool, on_batch)
     finally:
         if pool is not None:
             pool.shutdown()
     release = getattr(model, "release_memory", None)  # a Model's; a stand-in that runs patches may have none
-    if release is not None and refine and pool is not None:
+    if release is not None and refine and large:
         release()  # the engine's working memory, before a large refinement's peak (a small one's is no concern)
     if filled != len(candidates):  # every point is owned once, so this is a bug, not bad input
         raise RuntimeError(f"patches gave {filled} candidates for {len(points)} points x {r}; expected {len(candidates)}")

@@ -184,6 +184,8 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
                 verbose=False,
             )
         proto = onnx.load(tmp)
+        for node in proto.graph.node:  # the exporter's per-node notes (stack traces): 0.6 of 3.9 MB, read by nothing
+            del node.metadata_props[:]
         del proto.metadata_props[:]
         for key, value in build_metadata(model.config, provenance, metrics).items():
             entry = proto.metadata_props.add()

@@ -94,6 +94,42 @@ def test_features_from_one_distance_matrix_equal_each_levels_own_queries(change)
         torch.testing.assert_close(g, w, rtol=0, atol=1e-6 * float(w.abs().max()))
 
 
+def test_ball_slots_counts_the_fullest_ball_of_the_batch():
+    from training.network import _ball_slots
+
+    d2 = torch.full((2, 3, 40), 4.0)
+    d2[0, 1, :5] = 0.01  # 5 points within 0.2 of one centroid
+    d2[1, 2, :3] = 0.04  # 3 at exactly the radius (a ball query keeps them: d2 <= r^2)
+    assert _ball_slots(d2, 0.2, 32) == 5
+    assert _ball_slots(d2[1:], 0.2, 32) == 3
+    assert _ball_slots(d2, 0.2, 4) == 4  # never more than nsample
+    assert _ball_slots(d2, 0.05, 32) == 1  # empty balls still keep their nearest point
+    d2[0, 0] = 0.0
+    assert _ball_slots(d2, 0.2, 32) == 32
+
+
+def test_inference_groups_only_the_slots_the_batch_needs_with_the_training_output():
+    """In eval mode each level's top-k takes as many neighbours as the batch's fullest ball holds
+    (`_ball_slots`); the slots it drops are padding, copies of slot 0 that change no max-pool.
+    The output equals training mode's (every level's nsample), in float64, where a sparse patch
+    holds at most 7 points in a first-level ball and a dense one fills all 32."""
+    from training.network import _ball_slots, _block
+
+    torch.manual_seed(3)
+    model = PUNet(FAST.network).double()
+    sparse = torch.randn(1, 256, 3, dtype=torch.float64)
+    dense = 0.05 * torch.randn(1, 256, 3, dtype=torch.float64)
+    sparse = sparse / sparse.norm(dim=2).max()
+    for x, most in ((sparse, 7), (torch.cat([sparse, dense]), 32)):
+        d2 = ((x.unsqueeze(2) - x.unsqueeze(1)) ** 2).sum(-1)
+        assert _ball_slots(_block(d2, 1, 1), model.levels[0].radius, 32) == most
+        with torch.no_grad():
+            got = model.eval()(x)
+            want = model.train()(x)
+        assert float(want.abs().max()) > 0.5
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("rate", [2, 4])
 def test_output_shape(rate):
     cfg = NetworkConfig(**{**tiny_network_config().to_dict(), "rate": rate})

@@ -68,6 +68,18 @@ def _block(d2: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
     return d2
 
 
+def _ball_slots(d2: torch.Tensor, radius: float, nsample: int) -> int:
+    """The slots a batch's ball query needs: the most points any centroid of the batch holds
+    within ``radius`` (rows of ``d2 (B, S, N)``), at least 1 and at most ``nsample``. Counted
+    in float32: as int64 the cast and the sum were 12 % of a cell patch's time."""
+    count = (d2 <= radius * radius).to(d2.dtype).sum(-1).reshape(-1).amax(0).to(torch.int64).clamp(1, nsample)
+    k = int(count.item())  # data-dependent: the exported graph computes it per batch
+    torch._check(k >= 1)
+    torch._check(k <= nsample)
+    torch._check(k <= d2.shape[-1])
+    return k
+
+
 class SetAbstraction(nn.Module):
     """One PointNet++ level: ball query around the prefix centroids, MLP, max-pool.
 
@@ -232,27 +244,37 @@ class PUNet(nn.Module):
             return self.pointnet(xyz)
         # Every level's points are a prefix of the patch (the input is in FPS order), so every
         # ball query and 3-NN interpolation reads a block of one (B, N, N) distance matrix,
-        # computed once instead of seven times, and levels that group the same points (the
-        # first two group all N, around N and N / 2 centroids) share one top-k. The same function
-        # as per-level queries (`SetAbstraction.forward` computes its own without ``idx``);
-        # OpenVINO runs a 1,024-point patch 1.13x (f32) and 1.16x (mixed bf16) faster,
-        # onnxruntime as fast as before.
+        # computed once instead of seven times. The same function as per-level queries
+        # (`SetAbstraction.forward` computes its own without ``idx``); OpenVINO runs a 1,024-point
+        # patch 1.13x (f32) and 1.16x (mixed bf16) faster, onnxruntime as fast as before.
+        # - Training: levels that group the same points (the first two group all N, around N and
+        #   N / 2 centroids) share one top-k of every level's nsample.
+        # - Inference (eval mode, and so every exported file): each level's top-k takes only as
+        #   many neighbours as the batch's fullest ball holds (`_ball_slots`, counted in the graph
+        #   per batch). The slots it leaves out are padding (copies of slot 0, which change no
+        #   max-pool), so the output is the same to the bit; on cell patches the first level's
+        #   balls hold at most 5-9 points of its 32 slots. onnxruntime 1.07x per cell patch
+        #   (docs/benchmarks.md, "Ball queries as wide as the batch's fullest ball").
         d2 = square_distance(xyz, xyz)
         level_xyz, features = xyz, None
         aggregated = []
         last = len(self.levels) - 1
         searched = 1  # the points a level groups: the first N // searched of the patch
-        nearest: dict[int, tuple] = {}  # searched -> (centroid divisor, k, distances, indices) of one top-k
+        nearest: dict[int, tuple] = {}  # training: searched -> (centroid divisor, k, distances, indices) of one top-k
         for i, level in enumerate(self.levels):
             kept = searched * level.divisor  # its centroids: the first N // kept
-            have = nearest.get(searched)
-            if have is None or have[0] > kept or have[1] < level.nsample:
-                have = (kept, level.nsample, *nearest_k(_block(d2, kept, searched), level.nsample))
-                nearest[searched] = have
-            dist, idx = have[2], have[3]
-            if have[0] != kept or have[1] != level.nsample:
-                rows = xyz.shape[1] // kept
-                dist, idx = dist[:, :rows, : level.nsample], idx[:, :rows, : level.nsample]
+            if not self.training:
+                block = _block(d2, kept, searched)
+                dist, idx = nearest_k(block, _ball_slots(block, level.radius, level.nsample))
+            else:
+                have = nearest.get(searched)
+                if have is None or have[0] > kept or have[1] < level.nsample:
+                    have = (kept, level.nsample, *nearest_k(_block(d2, kept, searched), level.nsample))
+                    nearest[searched] = have
+                dist, idx = have[2], have[3]
+                if have[0] != kept or have[1] != level.nsample:
+                    rows = xyz.shape[1] // kept
+                    dist, idx = dist[:, :rows, : level.nsample], idx[:, :rows, : level.nsample]
             level_xyz, features = level(level_xyz, features, within_radius(dist, idx, level.radius))
             searched = kept
             if self.config.aggregation == "last":

@@ -71,7 +71,7 @@ def _block(d2: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
 def _ball_slots(d2: torch.Tensor, radius: float, nsample: int) -> int:
     """The slots a batch's ball query needs: the most points any centroid of the batch holds
     within ``radius`` (rows of ``d2 (B, S, N)``), at least 1 and at most ``nsample``. Counted
-    in float32: as int64 the cast and the sum were 12 % of a cell patch's time."""
+    in float32: in int64 the cast and the sum were 12 % of a cell patch's time."""
     count = (d2 <= radius * radius).to(d2.dtype).sum(-1).reshape(-1).amax(0).to(torch.int64).clamp(1, nsample)
     k = int(count.item())  # data-dependent: the exported graph computes it per batch
     torch._check(k >= 1)
@@ -249,23 +249,19 @@ class PUNet(nn.Module):
         # patch 1.13x (f32) and 1.16x (mixed bf16) faster, onnxruntime as fast as before.
         # - Training: levels that group the same points (the first two group all N, around N and
         #   N / 2 centroids) share one top-k of every level's nsample.
-        # - Inference (eval mode, and so every exported file): each level's top-k takes only as
-        #   many neighbours as the batch's fullest ball holds (`_ball_slots`, counted in the graph
-        #   per batch). The slots it leaves out are padding (copies of slot 0, which change no
-        #   max-pool), so the output is the same to the bit; on cell patches the first level's
-        #   balls hold at most 5-9 points of its 32 slots. onnxruntime 1.07x per cell patch
-        #   (docs/benchmarks.md, "Ball queries as wide as the batch's fullest ball").
+        # - Inference (eval mode, and so every exported file): `_ball_queries`, each level's
+        #   top-k only as wide as its batch's fullest ball.
         d2 = square_distance(xyz, xyz)
         level_xyz, features = xyz, None
         aggregated = []
         last = len(self.levels) - 1
         searched = 1  # the points a level groups: the first N // searched of the patch
         nearest: dict[int, tuple] = {}  # training: searched -> (centroid divisor, k, distances, indices) of one top-k
+        queries = None if self.training else self._ball_queries(d2)
         for i, level in enumerate(self.levels):
             kept = searched * level.divisor  # its centroids: the first N // kept
-            if not self.training:
-                block = _block(d2, kept, searched)
-                dist, idx = nearest_k(block, _ball_slots(block, level.radius, level.nsample))
+            if queries is not None:
+                dist, idx = queries[i]
             else:
                 have = nearest.get(searched)
                 if have is None or have[0] > kept or have[1] < level.nsample:
@@ -287,6 +283,50 @@ class PUNet(nn.Module):
                 reduced = _pointwise(self.reducers[i - 1], features)
                 aggregated.append(torch.relu(self._interpolate(xyz, level_xyz, reduced, d2, kept)))
         return aggregated
+
+    def _ball_queries(self, d2: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each level's sorted nearest neighbours (`nearest_k`'s distances and indices) for its
+        ball query, from the distance matrix ``d2 (B, N, N)``, each only as wide as the batch's
+        fullest ball (`_ball_slots`, counted in the graph per batch) instead of nsample.
+
+        The slots left out are padding (copies of slot 0, which change no max-pool), so the
+        output is the same to the bit. Levels that group the same points (the first two: all N
+        points, around N and N / 2 centroids) split the rows into bands: the first N / 2 rows,
+        centroids of both, take one top-k as wide as the wider of the two levels needs, each level
+        reading its first columns, and the other N / 2 rows one as wide as the first level needs.
+        On the 1M cloud's cell patches the batches' fullest balls hold a median of 11, 24, 30 and
+        30 of the 32 slots (on the example scan's 5-9 at the first level); onnxruntime runs the
+        cell patches 1.06x (1M) and 1.07x (the scan) faster, one top-k per level only 1.02-1.03x,
+        and counts summed as int64 instead of float32 made it slower than before (a cast and a sum
+        over the matrix were 12 % of the time): docs/benchmarks.md, "Ball queries as wide as the
+        batch's fullest ball".
+        """
+        n = d2.shape[1]
+        plan, searched = [], 1  # per level: the points it groups (the first N // searched), its centroids' divisor
+        for level in self.levels:
+            plan.append((searched, searched * level.divisor, level))
+            searched *= level.divisor
+        groups: dict[int, list[int]] = {}
+        for i, (searched, _, _) in enumerate(plan):
+            groups.setdefault(searched, []).append(i)
+        out: list = [None] * len(plan)
+        for searched, members in groups.items():
+            cols = _block(d2, 1, searched)
+            members = sorted(members, key=lambda i: plan[i][1])  # most centroids first
+            rows = [n // plan[i][1] for i in members]
+            slots = [_ball_slots(cols[:, :r], plan[i][2].radius, plan[i][2].nsample) for i, r in zip(members, rows)]
+            # band b: rows [rows[b + 1], rows[b]), centroids of members 0..b
+            bands = []
+            for b in range(len(members)):
+                k = slots[b]
+                for j in range(b):
+                    k = torch.sym_max(k, slots[j])
+                lo = rows[b + 1] if b + 1 < len(members) else 0
+                bands.append(nearest_k(cols[:, lo : rows[b]], k))
+            for m, i in enumerate(members):
+                parts = [bands[b] for b in reversed(range(m, len(members)))]  # rows from 0 on
+                out[i] = tuple(torch.cat([part[t][..., : slots[m]] for part in parts], dim=1) for t in (0, 1))
+        return out
 
     @staticmethod
     def _interpolate(xyz: torch.Tensor, level_xyz: torch.Tensor, features: torch.Tensor, d2: torch.Tensor, kept: int) -> torch.Tensor:

@@ -296,7 +296,7 @@ class PUNet(nn.Module):
         reading its first columns, and the other N / 2 rows one as wide as the first level needs.
         On the 1M cloud's cell patches the batches' fullest balls hold a median of 11, 24, 30 and
         30 of the 32 slots (on the example scan's 5-9 at the first level); onnxruntime runs the
-        cell patches 1.03-1.07x faster (1M and the scan), one top-k per level only 1.02-1.03x,
+        cell patches 1.03-1.07x faster (1M and the scan), one top-k per level 1.01-1.07x,
         and counts summed as int64 instead of float32 made it slower than before (a cast and a sum
         over the matrix were 12 % of the time): docs/benchmarks.md, "Ball queries as wide as the
         batch's fullest ball".

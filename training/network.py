@@ -247,30 +247,14 @@ class PUNet(nn.Module):
         # computed once instead of seven times. The same function as per-level queries
         # (`SetAbstraction.forward` computes its own without ``idx``); OpenVINO runs a 1,024-point
         # patch 1.13x (f32) and 1.16x (mixed bf16) faster, onnxruntime as fast as before.
-        # - Training: levels that group the same points (the first two group all N, around N and
-        #   N / 2 centroids) share one top-k of every level's nsample.
-        # - Inference (eval mode, and so every exported file): `_ball_queries`, each level's
-        #   top-k only as wide as its batch's fullest ball.
+        # Levels that group the same points share top-ks, each as wide as needed (`_ball_queries`).
         d2 = square_distance(xyz, xyz)
         level_xyz, features = xyz, None
         aggregated = []
         last = len(self.levels) - 1
         searched = 1  # the points a level groups: the first N // searched of the patch
-        nearest: dict[int, tuple] = {}  # training: searched -> (centroid divisor, k, distances, indices) of one top-k
-        queries = None if self.training else self._ball_queries(d2)
-        for i, level in enumerate(self.levels):
+        for i, (level, (dist, idx)) in enumerate(zip(self.levels, self._ball_queries(d2))):
             kept = searched * level.divisor  # its centroids: the first N // kept
-            if queries is not None:
-                dist, idx = queries[i]
-            else:
-                have = nearest.get(searched)
-                if have is None or have[0] > kept or have[1] < level.nsample:
-                    have = (kept, level.nsample, *nearest_k(_block(d2, kept, searched), level.nsample))
-                    nearest[searched] = have
-                dist, idx = have[2], have[3]
-                if have[0] != kept or have[1] != level.nsample:
-                    rows = xyz.shape[1] // kept
-                    dist, idx = dist[:, :rows, : level.nsample], idx[:, :rows, : level.nsample]
             level_xyz, features = level(level_xyz, features, within_radius(dist, idx, level.radius))
             searched = kept
             if self.config.aggregation == "last":
@@ -286,14 +270,15 @@ class PUNet(nn.Module):
 
     def _ball_queries(self, d2: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Each level's sorted nearest neighbours (`nearest_k`'s distances and indices) for its
-        ball query, from the distance matrix ``d2 (B, N, N)``, each only as wide as the batch's
-        fullest ball (`_ball_slots`, counted in the graph per batch) instead of nsample.
+        ball query, from the distance matrix ``d2 (B, N, N)``. In training each takes its level's
+        nsample; in eval mode (and so in every exported file) only as many as the batch's fullest
+        ball holds (`_ball_slots`, counted in the graph per batch). The slots left out are padding
+        (copies of slot 0, which change no max-pool), so the output is the same to the bit.
 
-        The slots left out are padding (copies of slot 0, which change no max-pool), so the
-        output is the same to the bit. Levels that group the same points (the first two: all N
-        points, around N and N / 2 centroids) split the rows into bands: the first N / 2 rows,
-        centroids of both, take one top-k as wide as the wider of the two levels needs, each level
-        reading its first columns, and the other N / 2 rows one as wide as the first level needs.
+        Levels that group the same points (the first two: all N points, around N and N / 2
+        centroids) split the rows into bands: the first N / 2 rows, centroids of both, take one
+        top-k as wide as the wider of the two levels needs, each level reading its first columns,
+        and the other N / 2 rows one as wide as the first level needs.
         On the 1M cloud's cell patches the batches' fullest balls hold a median of 11, 24, 30 and
         30 of the 32 slots (on the example scan's 5-9 at the first level); onnxruntime runs the
         cell patches 1.03-1.07x faster (1M and the scan), one top-k per level 1.01-1.07x,
@@ -314,13 +299,13 @@ class PUNet(nn.Module):
             cols = _block(d2, 1, searched)
             members = sorted(members, key=lambda i: plan[i][1])  # most centroids first
             rows = [n // plan[i][1] for i in members]
-            slots = [_ball_slots(cols[:, :r], plan[i][2].radius, plan[i][2].nsample) for i, r in zip(members, rows)]
-            # band b: rows [rows[b + 1], rows[b]), centroids of members 0..b
+            levels = [plan[i][2] for i in members]
+            slots = [lv.nsample if self.training else _ball_slots(cols[:, :r], lv.radius, lv.nsample)
+                     for lv, r in zip(levels, rows)]
+            # band b: rows [rows[b + 1], rows[b]), centroids of members 0..b, so as wide as the widest of them
             bands = []
             for b in range(len(members)):
-                k = slots[b]
-                for j in range(b):
-                    k = torch.sym_max(k, slots[j])
+                k = slots[0] if b == 0 else torch.sym_max(k, slots[b])
                 lo = rows[b + 1] if b + 1 < len(members) else 0
                 bands.append(nearest_k(cols[:, lo : rows[b]], k))
             for m, i in enumerate(members):

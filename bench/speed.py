@@ -161,7 +161,7 @@ def sweep_session_settings(model_path: Path) -> list[tuple[str, float]]:
     (at batch 8), one block of runs each."""
     import onnxruntime as ort
 
-    from export.onnx_export import random_unit_patches
+    from export.onnx_export import feed, random_unit_patches
 
     levels = {
         "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL, "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
@@ -180,7 +180,8 @@ def sweep_session_settings(model_path: Path) -> list[tuple[str, float]]:
         sess = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
         x = random_unit_patches(batch, sess.get_inputs()[0].shape[1], seed=0)
         sessions[label] = (sess, x, batch)
-    times = {label: _time_block(lambda s=sess, x=x: s.run(None, {"points": x})) for label, (sess, x, _) in sessions.items()}
+    feeds = {label: feed(sess, x) for label, (sess, x, _) in sessions.items()}  # every row of the row input
+    times = {label: _time_block(lambda s=sess, f=feeds[label]: s.run(None, f)) for label, (sess, _, _) in sessions.items()}
     return [(label, statistics.median(times[label]) / sessions[label][2] * 1e3) for label in sessions]
 
 
@@ -205,12 +206,17 @@ def _openvino_runner(path: Path, precision: str):
     import openvino as ov
     from openvino.frontend import FrontEndManager
 
-    from puup.model import openvino_config
+    from puup.model import every_row, openvino_config
 
     frontend = FrontEndManager().load_by_framework("onnx")
     compiled = ov.Core().compile_model(frontend.convert(frontend.load(str(path))), "CPU", openvino_config(precision=precision))
     request = compiled.create_infer_request()
-    return (lambda x: request.infer({0: x})[0]), compiled.get_property("INFERENCE_PRECISION_HINT").to_string()
+    rows = len(compiled.inputs) > 1  # the row input: every row, as `Model.run` without rows
+
+    def run(x):
+        return request.infer({0: x, 1: every_row(x)} if rows else {0: x})[0]
+
+    return run, compiled.get_property("INFERENCE_PRECISION_HINT").to_string()
 
 
 def time_engines(model_path: Path, int8_path: Path, *, repeats: int = REPEATS, rounds: int = ENGINE_ROUNDS,

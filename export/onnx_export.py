@@ -36,6 +36,28 @@ PARITY_BATCHES = (1, 3)
 MAX_PATCH_POINTS = 8192
 # Patch widths, in multiples of num_points, the parity check also runs on such a model.
 PARITY_WIDTHS = (2,)
+# The second input of every export: (batch, K) int64, the rows of each patch whose outputs are wanted
+# (`PUNet.forward(rows=...)`; docs/model-format.md). Feeding all rows gives the whole output.
+ROW_INPUT = "rows"
+
+
+def feed(session, points: np.ndarray, rows: np.ndarray | None = None) -> dict:
+    """onnxruntime's input dict for ``points`` (B, P, 3) float32 on ``session``: with the file's
+    row input, if it has one, set to ``rows`` (B, K) int64 or, for None, every row of each patch."""
+    names = [i.name for i in session.get_inputs()]
+    out = {names[0]: points}
+    if ROW_INPUT in names[1:]:
+        b, p = points.shape[:2]
+        out[ROW_INPUT] = np.broadcast_to(np.arange(p), (b, p)).copy() if rows is None else rows
+    return out
+
+
+def sample_rows(batch: int, points: int, *, seed: int) -> np.ndarray:
+    """(batch, K) int64 sorted random rows of each of ``batch`` patches of ``points`` rows
+    (K = 3/4 of them, as a cell patch owns ~800 of 1,024), for parity checks."""
+    rng = np.random.default_rng(seed)
+    k = max(1, 3 * points // 4)
+    return np.stack([np.sort(rng.choice(points, k, replace=False)) for _ in range(batch)]).astype(np.int64)
 
 
 class ParityReport(NamedTuple):
@@ -46,16 +68,21 @@ class ParityReport(NamedTuple):
     patches: int
 
 
-def build_metadata(config: NetworkConfig, provenance: dict | None = None, metrics: dict | None = None) -> dict:
-    """The metadata dict written into the model file (each value is JSON-encoded)."""
+def build_metadata(config: NetworkConfig, provenance: dict | None = None, metrics: dict | None = None, *,
+                   row_input: bool = True) -> dict:
+    """The metadata dict written into the model file (each value is JSON-encoded); without
+    ``row_input``, that of a file without the row input (format version 1)."""
+    layout = "row j * patch_size + i comes from expansion branch j of input point i"
+    rows = {"row_input": ROW_INPUT} if row_input else {}
     return {
-        "puup_format_version": METADATA_FORMAT_VERSION,
+        "puup_format_version": METADATA_FORMAT_VERSION if row_input else 1,
         "architecture": "PU-Net (Yu et al., CVPR 2018)",
         "precision": "fp32",
         "rate": config.rate,
         "patch_size": config.num_points,
         "input_name": "points",
         "output_name": "upsampled",
+        **rows,
         "normalisation": {
             "type": "unit_sphere",
             "center": "centroid of the patch's input points",
@@ -66,7 +93,8 @@ def build_metadata(config: NetworkConfig, provenance: dict | None = None, metric
             "description": "points of each patch ordered by farthest point sampling from index 0; "
             "set-abstraction level i uses the first patch_size / level_divisors[i] points as centroids",
         },
-        "output_layout": "row j * patch_size + i comes from expansion branch j of input point i",
+        "output_layout": layout + (f"; for the {ROW_INPUT!r} input (B, K) int64, row j * K + m from branch j of input "
+                                   "point rows[b, m]" if row_input else ""),
         **({"wide_patches": wide_patches(config)} if wide_patches(config) else {}),
         "network": config.to_dict(),
         "training": provenance or {},
@@ -134,20 +162,26 @@ def check_parity(model: PUNet, path: str | Path, *, seed: int = 0, tolerance: fl
         sizes += [(1, w * model.config.num_points) for w in PARITY_WIDTHS]
     for i, (b, n) in enumerate(sizes):
         x = random_unit_patches(b, n, seed=seed + i)
-        got = session.run(None, {"points": x})[0]
-        with torch.no_grad():
-            want = model(torch.from_numpy(x)).numpy()
-        if got.shape != want.shape:
-            raise ValueError(f"onnxruntime output shape {got.shape} differs from torch {want.shape}")
-        worst = max(worst, float(np.abs(got - want).max()))
+        selects = ROW_INPUT in [i.name for i in session.get_inputs()]
+        for rows in (None, sample_rows(b, n, seed=seed + i)) if selects else (None,):  # every row, and some
+            got = session.run(None, feed(session, x, rows))[0]
+            with torch.no_grad():
+                want = model(torch.from_numpy(x), None if rows is None else torch.from_numpy(rows)).numpy()
+            if got.shape != want.shape:
+                raise ValueError(f"onnxruntime output shape {got.shape} differs from torch {want.shape}")
+            worst = max(worst, float(np.abs(got - want).max()))
         count += b
     if not worst <= tolerance:
         raise ValueError(f"onnxruntime differs from torch by {worst:.3g} > tolerance {tolerance:g}")
     return ParityReport(worst, tolerance, count)
 
 
-def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = None, metrics: dict | None = None) -> ParityReport:
+def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = None, metrics: dict | None = None,
+                row_input: bool = True) -> ParityReport:
     """Export `model` to `path` (opset OPSET, dynamic batch, weights inside the file).
+
+    row_input: give the file its second input, ROW_INPUT (format version 2); without it the
+    file has the points alone and is what puup read before (version 1), for an older puup.
 
     Writes through a temporary file in the same folder, checks the domain and parity,
     then renames; on any failure no file is left at `path`.
@@ -161,8 +195,10 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
     os.close(fd)
     try:
         example = torch.from_numpy(random_unit_patches(2, model.config.num_points, seed=0))
+        example_rows = torch.from_numpy(sample_rows(2, model.config.num_points, seed=0))
         batch = torch.export.Dim("batch", min=1, max=4096)
         axes = {0: batch}
+        row_axes = {0: batch, 1: torch.export.Dim("rows", min=1, max=MAX_PATCH_POINTS)}
         wide = wide_patches(model.config)
         if wide:  # the point axis too, in multiples of the last level's divisor
             m = wide["multiple"]
@@ -173,11 +209,11 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
             warnings.simplefilter("ignore")
             torch.onnx.export(
                 model,
-                (example,),
+                (example, example_rows) if row_input else (example,),
                 tmp,
-                input_names=["points"],
+                input_names=["points", ROW_INPUT] if row_input else ["points"],
                 output_names=["upsampled"],
-                dynamic_shapes={"xyz": axes},
+                dynamic_shapes={"xyz": axes, "rows": row_axes} if row_input else {"xyz": axes},
                 opset_version=OPSET,
                 dynamo=True,
                 external_data=False,
@@ -187,7 +223,7 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
         for node in proto.graph.node:  # the exporter's per-node notes (stack traces): 0.6 of 3.9 MB, read by nothing
             del node.metadata_props[:]
         del proto.metadata_props[:]
-        for key, value in build_metadata(model.config, provenance, metrics).items():
+        for key, value in build_metadata(model.config, provenance, metrics, row_input=row_input).items():
             entry = proto.metadata_props.add()
             entry.key = key
             entry.value = json.dumps(value)

@@ -49,7 +49,7 @@ def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    from export.onnx_export import check_default_domain, publish_file, random_unit_patches
+    from export.onnx_export import check_default_domain, feed, publish_file, random_unit_patches, sample_rows
 
     src, dst = Path(src), Path(dst)
     original = onnx.load(str(src))
@@ -86,8 +86,9 @@ def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_
         check_default_domain(tmp)
         sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (src, tmp)]
         x = random_unit_patches(COMPARE_PATCHES, json.loads(meta["patch_size"]), seed=0)
-        want, got = (s.run(None, {s.get_inputs()[0].name: x})[0] for s in sessions)
-        diff = np.abs(got - want)
+        rows = sample_rows(len(x), len(x[0]), seed=0)
+        diff = np.concatenate([np.abs(got - want).ravel() for want, got in zip(
+            *([s.run(None, feed(s, x, r))[0] for r in (None, rows)] for s in sessions))])
         report = QuantReport(float(diff.max()), float(diff.mean()), tolerance)
         if not report.max_abs_diff <= tolerance:
             raise ValueError(f"the int8 copy differs from {src} by {report.max_abs_diff:.3g} > tolerance {tolerance:g}")

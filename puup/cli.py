@@ -538,6 +538,8 @@ def info(
             ("patch size", f"{meta['patch_size']} points in, {meta['rate'] * meta['patch_size']} out"),
             ("wide patches", f"multiples of {net.patch_multiple} points up to {net.max_patch_points:,} (--tiling cells)"
              if net.wide else "no: ball tiling only"),
+            ("row input", f"yes ({meta['row_input']!r}): computes only the rows each patch keeps" if net.selects_rows
+             else "no: computes every row of a patch"),
             ("normalisation", meta["normalisation"].get("type")),
             ("input ordering", meta["input_ordering"].get("type")),
             ("radii", meta["network"].get("radii")),

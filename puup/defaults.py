@@ -158,8 +158,11 @@ MIN_PATCH_RADIUS = 1e-12
 SEED = 0
 
 # --- model file ---------------------------------------------------------------------
-# Metadata format version this runtime writes and reads.
-METADATA_FORMAT_VERSION = 1
+# Metadata format version the exporter writes, and those this runtime reads. Version 2 files have a second
+# input, named by the metadata key "row_input": the rows of each patch whose outputs are wanted (docs/model-format.md);
+# an older puup refuses them by this number instead of failing on the missing input.
+METADATA_FORMAT_VERSION = 2
+METADATA_FORMAT_VERSIONS = (1, 2)
 # The model bundled in the package.
 DEFAULT_MODEL_NAME = "punet_x4.onnx"
 # The bundled model for noisy input: the default model fine-tuned with noise augmentation, run on the first pass of

@@ -35,6 +35,7 @@ OPTIONAL_KEYS = {
     "training": dict,
     "metrics": dict,
     "wide_patches": dict,
+    "row_input": str,
 }
 
 
@@ -148,10 +149,10 @@ def parse_metadata(props: dict[str, str], path: Path) -> ModelInfo:
         if key in meta and not isinstance(meta[key], kind):
             raise InputError(f"model {path}: metadata key {key!r} should be {kind.__name__}, got {meta[key]!r}")
     version = meta["puup_format_version"]
-    if version != defaults.METADATA_FORMAT_VERSION:
+    if version not in defaults.METADATA_FORMAT_VERSIONS:
         raise InputError(
             f"model {path}: metadata format version {version} is not supported (this puup reads "
-            f"{defaults.METADATA_FORMAT_VERSION}); upgrade puup or re-export the model"
+            f"{' and '.join(map(str, defaults.METADATA_FORMAT_VERSIONS))}); upgrade puup or re-export the model"
         )
     norm = meta["normalisation"].get("type")
     if norm != "unit_sphere":
@@ -195,8 +196,9 @@ class PrecisionSplit(NamedTuple):
 
     parts: ``(openvino.Model, inference precision)`` in run order, each a part's nodes with
     the tensors it reads from earlier parts as its inputs; sources[k][j]: where input j of
-    part k comes from, ``(earlier part, its output index)``, or None for the network's input
-    points. The last part's one output is the network's.
+    part k comes from, ``(earlier part, its output index)``, ``(-1, i)`` for the network's
+    input i, or None: in the first part, whose inputs are the network's, in order (the points,
+    then the rows of a file that has them). The last part's one output is the network's.
     """
 
     parts: list[tuple[Any, str]]
@@ -218,8 +220,9 @@ PART_PRECISIONS = {GEOMETRY: "f32", FEATURES: "bf16", OUTPUT_LAYER: "f32"}
 
 
 def split_for_bf16(model) -> PrecisionSplit:
-    """Cut ``model`` (an ``openvino.Model`` of a puup network: one input, the points; one
-    output) into a float32 geometry part, a bf16 part and a float32 output layer.
+    """Cut ``model`` (an ``openvino.Model`` of a puup network: its inputs, the points and the
+    rows of a file that has them; one output) into a float32 geometry part, a bf16 part and a
+    float32 output layer.
 
     A node is a *feature* node when one of its inputs is a weight (`_is_weight`) or another
     feature node, and a *geometry* node otherwise: in a puup network the geometry is the
@@ -285,17 +288,18 @@ def split_for_bf16(model) -> PrecisionSplit:
     used = sorted({GEOMETRY, *part.values()})
     outputs: dict[int, list] = {k: [] for k in used}  # each part's crossing tensors, in graph order
     where: dict[tuple[str, int], tuple[int, int] | None] = {}
+    inputs = list(model.get_parameters())
+    names = [p.get_name() for p in inputs]
     for key, (out, _) in crossing.items():
         if out.get_node().get_type_name() == "Parameter":
-            where[key] = None
+            where[key] = (-1, names.index(key[0]))
         else:
             k = part.get(key[0], GEOMETRY)
             where[key] = (used.index(k), len(outputs[k]))
             outputs[k].append(out)
-    (points,) = model.get_parameters()
     params: dict[int, list] = {k: [] for k in used}
     sources: dict[int, list] = {k: [] for k in used}
-    sources[GEOMETRY].append(None)
+    sources[GEOMETRY] += [None] * len(inputs)
     for key, (out, readers) in crossing.items():
         for k in sorted(readers):
             param = op.Parameter(out.get_element_type(), out.get_partial_shape())
@@ -307,7 +311,7 @@ def split_for_bf16(model) -> PrecisionSplit:
             sources[k].append(where[key])
     parts = []
     for k in used:
-        ins = [points] if k == GEOMETRY else params[k]
+        ins = inputs if k == GEOMETRY else params[k]
         outs = results if k == used[-1] else outputs[k]
         parts.append((OvModel(outs, ins, f"puup_part{k}"), PART_PRECISIONS[k]))
     return PrecisionSplit(parts, [sources[k] for k in used])
@@ -348,6 +352,22 @@ def openvino_config(threads: int | None = None, *, precision: str = "f32") -> di
         config[props.inference_num_threads] = int(threads)
         config[hints.enable_cpu_pinning] = False
     return config
+
+
+def every_row(patches: np.ndarray) -> np.ndarray:
+    """The row input that asks for every row of ``patches`` (B, P, 3): (B, P) int64, 0..P-1 in each."""
+    b, p = patches.shape[:2]
+    return np.broadcast_to(np.arange(p, dtype=np.int64), (b, p)).copy()
+
+
+def rows_of_output(out: np.ndarray, rows: np.ndarray, rate: int) -> np.ndarray:
+    """The rows ``rows (B, K)`` of each patch of a whole output ``out (B, rate * P, 3)`` (row j * P + i
+    from branch j of input row i), as a row input gives them: (B, rate * K, 3), row j * K + m from
+    branch j of input row rows[b, m]."""
+    b, k = rows.shape
+    whole = out.reshape(b, rate, -1, out.shape[-1])
+    picked = whole[np.arange(b)[:, None, None], np.arange(rate)[None, :, None], rows[:, None, :]]
+    return picked.reshape(b, rate * k, out.shape[-1])
 
 
 def _static(dims) -> list[int | None]:
@@ -405,7 +425,10 @@ class _OnnxruntimeSession:
         outputs = self.session.get_outputs()
         self.output_shape = _static(outputs[0].shape) if outputs else []
         self.output_name = outputs[0].name if outputs else ""
-        self.input_name = self.session.get_inputs()[0].name if self.input_shapes else ""
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.input_types = [i.type.removeprefix("tensor(").removesuffix(")") for i in self.session.get_inputs()]
+        self.input_name = self.input_names[0] if self.input_names else ""
+        self.row_input = ""  # the name of the file's row input, once `Model` has checked it
 
     @staticmethod
     def error_line(exc: Exception) -> str:
@@ -416,11 +439,15 @@ class _OnnxruntimeSession:
         """Nothing to do: the session was compiled when the file was loaded (``bf16`` is
         OpenVINO's alone; `Model` refuses it here)."""
 
-    def run(self, patches: np.ndarray) -> np.ndarray:
-        return self.thread.submit(self._run, patches).result()
+    def run(self, patches: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """The output for ``patches``; for a file with a row input, at ``rows`` (None: all)."""
+        return self.thread.submit(self._run, patches, None, rows).result()
 
-    def _run(self, patches: np.ndarray, options=None) -> np.ndarray:
-        return self.session.run(None, {self.input_name: patches}, options)[0]
+    def _run(self, patches: np.ndarray, options=None, rows: np.ndarray | None = None) -> np.ndarray:
+        feed = {self.input_name: patches}
+        if self.row_input:
+            feed[self.row_input] = every_row(patches) if rows is None else rows
+        return self.session.run(None, feed, options)[0]
 
     def release_memory(self, patch: np.ndarray) -> None:
         """Run ``patch`` once asking the arena to shrink: it keeps the largest working set any run
@@ -428,6 +455,10 @@ class _OnnxruntimeSession:
         options = import_onnxruntime().RunOptions()
         options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
         self.thread.submit(self._run, patch, options).result()
+
+
+# OpenVINO's element type names as onnxruntime's (tensor(int64) -> "int64" in `_OnnxruntimeSession`)
+_OPENVINO_TYPES = {"i64": "int64", "f32": "float", "i32": "int32"}
 
 
 class _OpenvinoSession:
@@ -454,6 +485,9 @@ class _OpenvinoSession:
         framework = self.model.get_rt_info()["framework"] if self.model.has_rt_info(["framework"]) else {}
         self.metadata = {str(key): value.astype(str) for key, value in framework.items()}
         self.input_shapes = [_openvino_shape(i.get_partial_shape()) for i in self.model.inputs]
+        self.input_names = [i.get_any_name() for i in self.model.inputs]
+        self.input_types = [_OPENVINO_TYPES.get(t, t) for t in (i.get_element_type().get_type_name() for i in self.model.inputs)]
+        self.row_input = ""  # the name of the file's row input, once `Model` has checked it
         self.output_shape = _openvino_shape(self.model.outputs[0].get_partial_shape()) if self.model.outputs else []
         self.output_name = self.model.outputs[0].get_any_name() if self.model.outputs else ""
 
@@ -500,14 +534,20 @@ class _OpenvinoSession:
         for compiled in self.compiled:
             compiled.release_memory()
 
-    def run(self, patches: np.ndarray) -> np.ndarray:
+    def run(self, patches: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """The output for ``patches``; for a file with a row input, at ``rows`` (None: all)."""
+        feed = {0: patches}
+        if self.row_input:
+            feed[1] = every_row(patches) if rows is None else rows
         if self.parts is None:
-            return self.request.infer({0: patches})[0]
-        self.request.infer({0: patches})
-        points = self.request.get_input_tensor(0)
+            return self.request.infer(feed)[0]
+        self.request.infer(feed)
         for request, sources in self.parts[1:]:  # earlier parts' output tensors, shared, not copied
             for j, source in enumerate(sources):
-                tensor = points if source is None else self.parts[source[0]][0].get_output_tensor(source[1])
+                if source is None or source[0] < 0:  # the network's input (`PrecisionSplit`)
+                    tensor = self.request.get_input_tensor(0 if source is None else source[1])
+                else:
+                    tensor = self.parts[source[0]][0].get_output_tensor(source[1])
                 request.set_input_tensor(j, tensor)
             request.infer()
         return self.parts[-1][0].get_output_tensor(0).data.copy()
@@ -558,9 +598,11 @@ class Model:
         shapes = self.session.input_shapes
         self.max_patch_points, self.patch_multiple = self.info.patch_size, self.info.patch_size
         wide = self.info.metadata.get("wide_patches")
-        if len(shapes) == 1 and shapes[0][-2:] == [None, 3] and wide is not None:
+        if len(shapes) == 2:
+            self._check_row_input()
+        if len(shapes) in (1, 2) and shapes[0][-2:] == [None, 3] and wide is not None:
             self.max_patch_points, self.patch_multiple = _wide_limits(wide, self.info.patch_size, self.path)
-        elif len(shapes) != 1 or shapes[0][-2:] != [self.info.patch_size, 3]:
+        elif len(shapes) not in (1, 2) or shapes[0][-2:] != [self.info.patch_size, 3]:
             raise InputError(f"model {self.path}: input {shapes} does not match patch_size={self.info.patch_size}")
         if bf16 and self.info.precision != "fp32":
             raise InputError(f"{{precision}} bf16 runs an fp32 model in mixed precision; {self.path} is {self.info.precision}: "
@@ -583,6 +625,22 @@ class Model:
         self.session.compile(self.path, bf16=bf16)
         if probe:
             self._probe()
+
+    def _check_row_input(self) -> None:
+        """A second input must be the row input its metadata names ("row_input"): (batch, K) int64."""
+        session = self.session
+        name, shape, kind = session.input_names[1], session.input_shapes[1], session.input_types[1]
+        declared = self.info.metadata.get("row_input")
+        if declared != name or len(shape) != 2 or kind != "int64":
+            raise InputError(f"model {self.path}: its second input {name!r} ({kind}, {shape}) is not the row input "
+                             f"(metadata key 'row_input' {declared!r}: (batch, K) int64); re-export the model")
+        session.row_input = name
+
+    @property
+    def selects_rows(self) -> bool:
+        """Whether the file computes only the rows `run` asks for (a row input: docs/model-format.md);
+        without one, `run` computes every row and picks them."""
+        return bool(self.session.row_input)
 
     def _probe(self) -> None:
         """Run the model once on `probe_patch` and check its output against the metadata, so
@@ -643,14 +701,33 @@ class Model:
         few ms); OpenVINO's compiled parts release their intermediate buffers."""
         self.session.release_memory(probe_patch(self.patch_size))
 
-    def run(self, patches: np.ndarray) -> np.ndarray:
+    def run(self, patches: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """patches: (B, P, 3) float32 -> (B, rate * P, 3) float32. P is patch_size, or for a
-        `wide` model any multiple of `patch_multiple` up to `max_patch_points`."""
+        `wide` model any multiple of `patch_multiple` up to `max_patch_points`.
+
+        rows: (B, K) integers in [0, P), or None for all P: only those rows' outputs,
+        (B, rate * K, 3), row j * K + m from branch j of input row rows[b, m] (the same values
+        as the whole output's row j * P + rows[b, m]). A file with a row input (`selects_rows`)
+        computes only those; another computes every row and picks them (`rows_of_output`)."""
         check_shape(patches, ("B", "P" if self.wide else self.patch_size, 3), name="patches")
         points = patches.shape[1]
         if points != self.patch_size and not (points % self.patch_multiple == 0 and points <= self.max_patch_points):
             raise ValueError(f"patches have {points} points; model {self.path} takes {self.patch_size}, or a multiple "
                              f"of {self.patch_multiple} up to {self.max_patch_points}")
-        out = self.session.run(np.ascontiguousarray(patches, dtype=np.float32))
-        self._check_output(out, len(patches), "a batch of patches", points)
+        patches = np.ascontiguousarray(patches, dtype=np.float32)
+        if rows is None:
+            out = self.session.run(patches)
+            self._check_output(out, len(patches), "a batch of patches", points)
+            return out
+        rows = np.asarray(rows)
+        if rows.ndim != 2 or rows.shape[0] != len(patches) or rows.shape[1] < 1 or not np.issubdtype(rows.dtype, np.integer):
+            raise ValueError(f"rows must be (B, K) integers with B = {len(patches)} and K >= 1, got {rows.dtype} {rows.shape}")
+        if rows.min() < 0 or rows.max() >= points:
+            raise ValueError(f"rows must be in [0, {points}), got {rows.min()}..{rows.max()}")
+        if not self.selects_rows:
+            out = self.session.run(patches)
+            self._check_output(out, len(patches), "a batch of patches", points)
+            return rows_of_output(out, rows, self.rate)
+        out = self.session.run(patches, np.ascontiguousarray(rows, dtype=np.int64))
+        self._check_output(out, len(patches), "a batch of patches", rows.shape[1])
         return out

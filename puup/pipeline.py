@@ -259,6 +259,21 @@ def prepare_patches(points: np.ndarray, rows: np.ndarray, tiles: PassTiles, *, p
     return NetworkBatch(np.stack([p[o] for p, o in zip(norm.points, orders)]), orders, norm.centres, norm.scales)
 
 
+def owned_rows(owned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows to ask a network for (`Model.run(rows=...)`), from ``owned (B, P)`` bool, the rows
+    of each patch whose outputs are kept: ``(rows (B, K) int64, valid (B, K) bool)`` with K the most
+    any patch owns (at least 1), each patch's owned rows in order, then its first one repeated
+    (row 0 where it owns none), ``valid`` False on those repeats."""
+    counts = owned.sum(axis=1)
+    k = max(int(counts.max(initial=0)), 1)
+    valid = np.arange(k) < counts[:, None]
+    rows = np.zeros((len(owned), k), np.int64)
+    rows[valid] = np.nonzero(owned)[1]  # row by row, in order
+    first = rows[:, :1].copy()
+    rows[~valid] = np.broadcast_to(first, rows.shape)[~valid]
+    return rows, valid
+
+
 def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: np.ndarray, sources: np.ndarray,
                  batch_size: int, pool, on_batch: Callable[[int, int], None] | None) -> int:
     """The network over every patch of ``plan``, ``batch_size`` at a time (`prepare_patches` with
@@ -279,13 +294,22 @@ def _run_patches(points: np.ndarray, model: Model, plan: PassTiles, candidates: 
             rows, batch = prepare(lo) if pending is None else pending.result()
             following = lo + batch_size
             pending = ahead.submit(prepare, following) if ahead is not None and following < total else None
-            out = denormalise_patches(model.run(batch.points), batch.centres, batch.scales)  # (b, r * P, 3)
-            # output row j * P + i comes from ordered input i; keep the rows of owned points
             order = np.stack(batch.orders)  # (b, P)
-            keep = np.tile(np.take_along_axis(plan.owned[lo : lo + len(order)], order, axis=1), r)
+            owned = np.take_along_axis(plan.owned[lo : lo + len(order)], order, axis=1)  # of the ordered rows
+            ordered = np.take_along_axis(rows, order, axis=1)  # the point of each ordered row
+            if getattr(model, "selects_rows", False):
+                # the network computes the owned rows only (after the levels, which group every row)
+                wanted, owned = owned_rows(owned)
+                ordered = np.take_along_axis(ordered, wanted, axis=1)
+                out = model.run(batch.points, wanted)  # (b, r * K, 3)
+            else:
+                out = model.run(batch.points)  # (b, r * P, 3)
+            out = denormalise_patches(out, batch.centres, batch.scales)
+            # output row j * P + i comes from ordered input i (j * K + m from wanted row m); keep the owned ones
+            keep = np.tile(owned, r)
             kept = out[keep]
             candidates[filled : filled + len(kept)] = kept
-            sources[filled : filled + len(kept)] = np.tile(np.take_along_axis(rows, order, axis=1), r)[keep]
+            sources[filled : filled + len(kept)] = np.tile(ordered, r)[keep]
             filled += len(kept)
             if on_batch is not None:
                 on_batch(min(following, total), total)

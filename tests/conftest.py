@@ -64,6 +64,17 @@ def tiny_model(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def single_input_model(tiny_model, tmp_path_factory):
+    """Path of the tiny model exported without the row input (format version 1), as files
+    before it were: the same weights."""
+    from export.onnx_export import export_onnx
+
+    path = tmp_path_factory.mktemp("single") / "single.onnx"
+    export_onnx(tiny_model[0], path, provenance={"data": "none", "note": "untrained test model"}, row_input=False)
+    return path
+
+
+@pytest.fixture(scope="session")
 def fixed_width_model(tiny_model, tmp_path_factory):
     """Path of the tiny model with its point axis fixed at its patch size, as an older export
     wrote it: a model that cannot take wide patches (no cell tiling)."""

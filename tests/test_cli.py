@@ -161,7 +161,7 @@ def test_info_prints_metadata_json():
     res = runner.invoke(app, ["info", "--json"])
     assert res.exit_code == 0
     meta = json.loads(res.stdout)
-    assert meta["rate"] == 4 and meta["puup_format_version"] == 1
+    assert meta["rate"] == 4 and meta["puup_format_version"] == 2 and meta["row_input"] == "rows"
 
 
 def test_info_says_whether_a_model_takes_wide_patches(fixed_width_model):

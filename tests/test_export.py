@@ -10,6 +10,7 @@ from export.onnx_export import (  # noqa: E402
     PARITY_TOLERANCE,
     check_default_domain,
     check_parity,
+    feed,
     random_unit_patches,
 )
 from puup.model import Model  # noqa: E402
@@ -78,7 +79,7 @@ def test_metadata_is_json_and_drives_the_runtime(tiny_model):
     _, path = tiny_model
     props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
     meta = {k: json.loads(v) for k, v in props.items()}
-    assert meta["puup_format_version"] == 1
+    assert meta["puup_format_version"] == 2 and meta["row_input"] == "rows"
     assert meta["rate"] == 4 and meta["patch_size"] == 64
     assert meta["network"]["radii"] == [0.2, 0.4, 0.6, 0.8]
     assert meta["training"]["data"] == "none"
@@ -145,7 +146,43 @@ def test_bundled_files_rebuild_in_torch_with_every_weight_by_name(noisy):
     path = default_noisy_model_path() if noisy else default_model_path()
     model, meta = load_onnx_model(path)
     x = random_unit_patches(2, 256, seed=3)
-    want = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"points": x})[0]
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    want = session.run(None, feed(session, x))[0]
     with torch.no_grad():
         got = model(torch.from_numpy(x)).numpy()
     np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_row_input_runs_only_the_asked_rows_with_the_whole_outputs_values(tiny_model, single_input_model):
+    from export.onnx_export import ROW_INPUT, sample_rows
+    from puup.model import rows_of_output
+
+    model, path = tiny_model
+    net, old = Model(path), Model(single_input_model)
+    assert net.selects_rows and not old.selects_rows
+    assert [i.name for i in onnx.load(str(path)).graph.input] == ["points", ROW_INPUT]
+    assert [i.name for i in onnx.load(str(single_input_model)).graph.input] == ["points"]
+    for n in (64, 128):
+        x = random_unit_patches(3, n, seed=n)
+        rows = sample_rows(3, n, seed=n)
+        rows[2, -4:] = rows[2, 0]
+        whole = net.run(x)
+        got = net.run(x, rows)
+        assert got.shape == (3, 4 * rows.shape[1], 3)
+        np.testing.assert_array_equal(got, rows_of_output(whole, rows, 4))  # the same computation on each row
+        with torch.no_grad():
+            want = model(torch.from_numpy(x), torch.from_numpy(rows)).numpy()
+        np.testing.assert_allclose(got, want, atol=PARITY_TOLERANCE)
+        # a file without the row input computes every row and picks them: the same values
+        np.testing.assert_allclose(old.run(x, rows), got, atol=PARITY_TOLERANCE)
+        np.testing.assert_array_equal(old.run(x, rows), rows_of_output(old.run(x), rows, 4))
+    x = random_unit_patches(2, 64, seed=0)
+    with pytest.raises(ValueError, match=r"rows must be in \[0, 64\), got 0..64"):
+        net.run(x, np.array([[0, 1], [2, 64]]))
+    with pytest.raises(ValueError, match="rows must be \\(B, K\\) integers with B = 2 and K >= 1, got float64"):
+        net.run(x, np.zeros((2, 3)))
+
+
+def test_single_input_export_is_format_version_1(single_input_model):
+    meta = {p.key: json.loads(p.value) for p in onnx.load(str(single_input_model)).metadata_props}
+    assert meta["puup_format_version"] == 1 and "row_input" not in meta and "rows" not in meta["output_layout"]

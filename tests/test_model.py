@@ -125,7 +125,7 @@ def test_onnxruntime_threads_flush_denormals_to_the_same_outputs(precision):
     import numpy as np
     import onnxruntime as ort
 
-    from puup.model import probe_patch
+    from puup.model import every_row, probe_patch
 
     net = Model(precision=precision)
     options = net.session.session.get_session_options()
@@ -136,7 +136,8 @@ def test_onnxruntime_threads_flush_denormals_to_the_same_outputs(precision):
     patches = (patches / np.linalg.norm(patches, axis=2, keepdims=True).max(axis=1, keepdims=True)).astype(np.float32)
     out = net.run(patches)
     assert out.shape == (4, net.rate * net.patch_size, 3)
-    np.testing.assert_array_equal(out, plain.run(None, {plain.get_inputs()[0].name: patches})[0])
+    assert [i.name for i in plain.get_inputs()] == ["points", "rows"]  # the bundled files have the row input
+    np.testing.assert_array_equal(out, plain.run(None, {"points": patches, "rows": every_row(patches)})[0])
     # this (the calling) thread, and threads it starts, still keep IEEE denormals
     import threading
 
@@ -171,3 +172,15 @@ def test_release_memory_asks_the_arena_to_shrink_and_changes_no_output():
     assert seen == ["cpu:0"]
     np.testing.assert_array_equal(net.run(patches), before)
     assert seen == ["cpu:0", None]  # the batches after it run without shrinking
+
+
+def test_a_second_input_must_be_the_declared_row_input(tiny_model, tmp_path):
+    _, path = tiny_model
+    assert Model(path).selects_rows
+    bad = rewrite_metadata(path, tmp_path / "m.onnx", lambda m: m.pop("row_input"))
+    with pytest.raises(InputError, match=r"its second input 'rows' \(int64, \[None, None\]\) is not the row input "
+                                         r"\(metadata key 'row_input' None: \(batch, K\) int64\); re-export the model"):
+        Model(bad)
+    other = rewrite_metadata(path, tmp_path / "o.onnx", lambda m: m.update(row_input=json.dumps("points")))
+    with pytest.raises(InputError, match="is not the row input"):
+        Model(other)

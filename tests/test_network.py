@@ -197,3 +197,20 @@ def test_pointnet_baseline_is_permutation_equivariant():
     assert torch.allclose(out_perm, expected, atol=1e-5)
     assert net.expand1.in_features == 4 * 64 + 3 and [f.shape[-1] for f in net.features(x)] == [64, 192]
     assert not hasattr(net, "levels")
+
+
+@pytest.mark.parametrize("kw", [{}, {"aggregation": "last"}, {"backbone": "pointnet", "residual": False}])
+def test_rows_give_exactly_those_rows_of_the_whole_output(kw):
+    """forward(rows=...) runs the interpolation, expansion and reconstruction on the asked rows
+    only: the same values as the whole output's rows j * N + rows[b, m], to the bit."""
+    torch.manual_seed(0)
+    net = _net(**kw).eval()
+    x = torch.rand(2, 256, 3) * 2 - 1
+    gen = torch.Generator().manual_seed(1)
+    rows = torch.stack([torch.randperm(256, generator=gen)[:150].sort().values for _ in range(2)])
+    rows[1, -5:] = rows[1, 0]  # a patch's rows may repeat (the pipeline pads with its first)
+    with torch.no_grad():
+        whole, some = net(x), net(x, rows)
+    assert some.shape == (2, 4 * 150, 3)
+    want = torch.stack([whole[b].reshape(4, 256, 3)[:, rows[b]].reshape(-1, 3) for b in range(2)])
+    assert torch.equal(some, want)

@@ -426,3 +426,39 @@ def test_large_passes_order_their_patches_on_threads_with_the_compiled_fps_to_th
     refined, _ = pipeline.upsample_pass(points, model, 36000)
     assert sum(looked_up) >= 2 * 36000  # both projections, and the spreading's second refresh
     assert np.array_equal(refined, pipeline.refine_candidates(plain.copy(), points, rate=4))
+
+
+def test_owned_rows_lists_each_patchs_owned_rows_then_repeats_its_first():
+    from puup.pipeline import owned_rows
+
+    owned = np.array([[False, True, False, True, True], [True, False, False, False, False], [False] * 5])
+    rows, valid = owned_rows(owned)
+    np.testing.assert_array_equal(rows, [[1, 3, 4], [0, 0, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(valid, [[True, True, True], [True, False, False], [False, False, False]])
+    rows, valid = owned_rows(np.zeros((2, 4), bool))  # no patch owns a row: one row asked, none kept
+    assert rows.shape == (2, 1) and not valid.any()
+
+
+@pytest.mark.parametrize("tiling, n", [("balls", 1500), ("cells", 9000)])
+def test_the_row_input_asks_for_the_owned_rows_and_changes_no_output(tiny_model, monkeypatch, tiling, n):
+    """Balls own about half of their rows and cells 800 of 1,024: with a row input the network
+    computes only those, and the points are the same to the bit as from every row."""
+    net = Model(tiny_model[1])
+    asked = []
+    run = net.run
+
+    def spy(patches, rows=None):
+        asked.append(None if rows is None else rows.shape[1] / patches.shape[1])
+        return run(patches, rows)
+
+    monkeypatch.setattr(net, "run", spy)
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    selected = upsample_points(p, net, tiling=tiling).points
+    assert asked and None not in asked and max(asked) < (0.85 if tiling == "cells" else 0.8)
+    asked.clear()
+    monkeypatch.setattr(Model, "selects_rows", property(lambda self: False))
+    whole = upsample_points(p, net, tiling=tiling).points
+    assert asked and set(asked) == {None}
+    assert np.array_equal(selected, whole)

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from training.config import NetworkConfig
-from training.ops import ball_query, group_points, nearest_k, square_distance, three_interpolate, within_radius
+from training.ops import ball_query, gather_points, group_points, nearest_k, square_distance, three_interpolate, within_radius
 
 # Smallest patch extent the xyz channel is divided by (a patch of coincident points).
 MIN_EXTENT = 1e-6
@@ -238,10 +238,13 @@ class PUNet(nn.Module):
             nn.init.normal_(layers[-1].weight, std=1e-3)
         self.reconstruct = nn.Sequential(*layers)
 
-    def features(self, xyz: torch.Tensor) -> list[torch.Tensor]:
-        """The per-point features the expansion concatenates (without xyz), each (B, N, C_i)."""
+    def features(self, xyz: torch.Tensor, rows: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """The per-point features the expansion concatenates (without xyz), each (B, N, C_i);
+        with ``rows`` (B, K) int64, only those rows of each patch, each (B, K, C_i): the levels
+        still group every point, and only the interpolation to the points and what follows
+        it are narrowed (`forward`)."""
         if self.config.backbone == "pointnet":
-            return self.pointnet(xyz)
+            return [gather_points(f, rows) if rows is not None else f for f in self.pointnet(xyz)]
         # Every level's points are a prefix of the patch (the input is in FPS order), so every
         # ball query and 3-NN interpolation reads a block of one (B, N, N) distance matrix,
         # computed once instead of seven times. The same function as per-level queries
@@ -249,6 +252,8 @@ class PUNet(nn.Module):
         # patch 1.13x (f32) and 1.16x (mixed bf16) faster, onnxruntime as fast as before.
         # Levels that group the same points share top-ks, each as wide as needed (`_ball_queries`).
         d2 = square_distance(xyz, xyz)
+        # the interpolations read the distances from the wanted rows only (a Gather of K rows)
+        to_rows = d2 if rows is None else gather_points(d2, rows)
         level_xyz, features = xyz, None
         aggregated = []
         last = len(self.levels) - 1
@@ -260,13 +265,19 @@ class PUNet(nn.Module):
             if self.config.aggregation == "last":
                 if i == last:
                     reduced = _pointwise(self.reducers[0], features)
-                    aggregated.append(reduced if i == 0 else torch.relu(self._interpolate(xyz, level_xyz, reduced, d2, kept)))
+                    aggregated.append(self._at_rows(reduced, rows) if i == 0 else
+                                      torch.relu(self._interpolate(level_xyz, reduced, to_rows, kept)))
             elif i == 0:
-                aggregated.append(features)
+                aggregated.append(self._at_rows(features, rows))
             else:
                 reduced = _pointwise(self.reducers[i - 1], features)
-                aggregated.append(torch.relu(self._interpolate(xyz, level_xyz, reduced, d2, kept)))
+                aggregated.append(torch.relu(self._interpolate(level_xyz, reduced, to_rows, kept)))
         return aggregated
+
+    @staticmethod
+    def _at_rows(features: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+        """``features (B, N, C)`` at ``rows (B, K)`` (all of them for None)."""
+        return features if rows is None else gather_points(features, rows)
 
     def _ball_queries(self, d2: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Each level's sorted nearest neighbours (`nearest_k`'s distances and indices) for its
@@ -314,18 +325,28 @@ class PUNet(nn.Module):
         return out
 
     @staticmethod
-    def _interpolate(xyz: torch.Tensor, level_xyz: torch.Tensor, features: torch.Tensor, d2: torch.Tensor, kept: int) -> torch.Tensor:
-        """`three_interpolate` of a level's features (its points: the first N // kept) to all N."""
-        return three_interpolate(xyz, level_xyz, features, _block(d2, 1, kept))
+    def _interpolate(level_xyz: torch.Tensor, features: torch.Tensor, d2: torch.Tensor, kept: int) -> torch.Tensor:
+        """`three_interpolate` of a level's features (its points: the first N // kept of the
+        patch) to the rows of ``d2 (B, R, N)``, the distances from each wanted point to the patch's."""
+        return three_interpolate(None, level_xyz, features, d2[..., : d2.shape[2] // kept] if kept > 1 else d2)
 
-    def forward(self, xyz: torch.Tensor) -> torch.Tensor:
-        """xyz: (B, N, 3) FPS-ordered unit-sphere patches -> (B, r * N, 3)."""
-        b, n, _ = xyz.shape
+    def forward(self, xyz: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """xyz: (B, N, 3) FPS-ordered unit-sphere patches -> (B, r * N, 3).
+
+        rows: (B, K) int64 in [0, N), or None for all N: the outputs of those rows of each
+        patch only, (B, r * K, 3), row j * K + m from branch j of input row rows[b, m]. Every
+        level still groups the whole patch; the interpolation, the expansion and the
+        reconstruction run on the K rows, whose outputs equal the full patch's at those rows
+        (the same operations on each row). `puup upsample` asks for the rows a patch owns.
+        """
         r = self.config.rate
         # each point's position in its patch, in units of the patch's extent: the unit-sphere
         # xyz itself for a training patch, and the same reading for a wider patch
         extent = torch.sqrt((xyz * xyz).sum(-1)).amax(dim=1, keepdim=True).clamp_min(MIN_EXTENT).unsqueeze(-1)
-        f = torch.cat([*self.features(xyz), xyz / extent], dim=-1)  # (B, N, 4 C + 3): 259 at the paper's sizes
+        features = self.features(xyz, rows)
+        xyz = self._at_rows(xyz, rows)
+        b, n, _ = xyz.shape
+        f = torch.cat([*features, xyz / extent], dim=-1)  # (B, N, 4 C + 3): 259 at the paper's sizes
         h = torch.relu(_pointwise(self.expand1, f))  # (B, N, r * e1)
         h = h.reshape(b, n, r, -1).transpose(1, 2)  # (B, r, N, e1)
         h = torch.relu(torch.matmul(h, self.expand2_weight.unsqueeze(0)) + self.expand2_bias)  # (B, r, N, e2)

@@ -96,10 +96,11 @@ def group_points(xyz: torch.Tensor, features: torch.Tensor | None, centroids: to
     return torch.cat([grouped, gather_points(features, idx)], dim=-1)
 
 
-def three_interpolate(dst: torch.Tensor, src: torch.Tensor, features: torch.Tensor, d2: torch.Tensor | None = None) -> torch.Tensor:
+def three_interpolate(dst: torch.Tensor | None, src: torch.Tensor, features: torch.Tensor,
+                      d2: torch.Tensor | None = None) -> torch.Tensor:
     """Inverse-distance interpolation from the 3 nearest source points.
 
-    dst: (B, N, 3) where to interpolate, src: (B, S, 3) with S >= 3, features: (B, S, C).
+    dst: (B, N, 3) where to interpolate (None when d2 is given), src: (B, S, 3) with S >= 3, features: (B, S, C).
     Weights are 1 / Euclidean distance (clamped at MIN_INTERP_DISTANCE), normalised to
     sum to 1. d2: ``square_distance(dst, src)`` when the caller has it (None: computed
     here). Returns (B, N, C) float32.

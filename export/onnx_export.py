@@ -7,9 +7,12 @@ be in the default ONNX domain and onnxruntime must match torch on random patches
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import logging
 import os
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -176,6 +179,16 @@ def check_parity(model: PUNet, path: str | Path, *, seed: int = 0, tolerance: fl
     return ParityReport(worst, tolerance, count)
 
 
+@contextlib.contextmanager
+def _replayed_on_error(printed: io.StringIO):
+    """Write what was captured in ``printed`` to stderr if the block raises."""
+    try:
+        yield
+    except BaseException:
+        sys.stderr.write(printed.getvalue())
+        raise
+
+
 def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = None, metrics: dict | None = None,
                 row_input: bool = True) -> ParityReport:
     """Export `model` to `path` (opset OPSET, dynamic batch, weights inside the file).
@@ -205,7 +218,10 @@ def export_onnx(model: PUNet, path: str | Path, *, provenance: dict | None = Non
             axes[1] = m * torch.export.Dim("patch", min=max(1, 16 // m), max=MAX_PATCH_POINTS // m)
         # the exporter logs a warning per missing torchvision op; nothing here uses torchvision
         logging.getLogger("torch.onnx").setLevel(logging.ERROR)
-        with warnings.catch_warnings():
+        # torch.export's first capture fails on the ball queries' data-dependent widths (`_ball_slots`) and prints
+        # its partial graph (~75 lines) to stderr before the exporter's next strategy succeeds: kept unless it fails
+        printed = io.StringIO()
+        with warnings.catch_warnings(), _replayed_on_error(printed), contextlib.redirect_stderr(printed):
             warnings.simplefilter("ignore")
             torch.onnx.export(
                 model,

@@ -186,3 +186,21 @@ def test_row_input_runs_only_the_asked_rows_with_the_whole_outputs_values(tiny_m
 def test_single_input_export_is_format_version_1(single_input_model):
     meta = {p.key: json.loads(p.value) for p in onnx.load(str(single_input_model)).metadata_props}
     assert meta["puup_format_version"] == 1 and "row_input" not in meta and "rows" not in meta["output_layout"]
+
+
+def test_export_prints_nothing_unless_it_fails(tiny_model, tmp_path, capfd):
+    # torch.export's first capture prints a partial graph to stderr before the exporter's next strategy works
+    from export.onnx_export import _replayed_on_error, export_onnx
+
+    export_onnx(tiny_model[0], tmp_path / "m.onnx")
+    out, err = capfd.readouterr()
+    assert "def forward" not in err and err.strip() == "" and out.strip() == ""
+    import contextlib
+    import io
+
+    printed = io.StringIO()
+    with pytest.raises(RuntimeError, match="boom"):
+        with _replayed_on_error(printed), contextlib.redirect_stderr(printed):
+            print("what the failed capture said", file=__import__("sys").stderr)
+            raise RuntimeError("boom")
+    assert "what the failed capture said" in capfd.readouterr().err

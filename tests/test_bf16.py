@@ -112,10 +112,10 @@ def test_split_cuts_at_the_layers_with_weights(ov):
     assert len(matmuls) == 1 and list(matmuls[0].get_output_partial_shape(0))[-1] == 3  # the layer that writes xyz
     # the expansion's concat reads the xyz divided by the patch extent, which the geometry part computes in
     # float32 (training/network.py): the layers never read the network's input directly
-    assert split.sources[0] == [None] and split.sources[1].count(None) == 0
+    assert split.sources[0] == [None, None] and split.sources[1].count(None) == 0  # the points and the rows
     for k, (m, _) in enumerate(split.parts):
         assert len(split.sources[k]) == len(m.inputs)
-        assert all(s is None or (s[0] < k and s[1] < len(split.parts[s[0]][0].outputs)) for s in split.sources[k])
+        assert all(s is None or s[0] == -1 or (s[0] < k and s[1] < len(split.parts[s[0]][0].outputs)) for s in split.sources[k])
     assert len(output.outputs) == 1
 
 

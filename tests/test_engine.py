@@ -316,3 +316,25 @@ def test_openvino_release_memory_changes_no_output(both):
     assert len(net.session.compiled) == 1
     net.release_memory()
     np.testing.assert_array_equal(net.run(x), before)
+
+
+def test_the_mixed_precision_split_runs_the_row_input_as_the_whole_model(monkeypatch):
+    """`split_for_bf16` cuts the graph into parts that read the network's two inputs (points,
+    rows) and each other's tensors. With every part compiled in f32 (no bfloat16 units are
+    needed for that) the chained parts must give OpenVINO f32's outputs, with and without rows."""
+    pytest.importorskip("openvino")
+    import puup.model as M
+    from puup.pipeline import owned_rows
+
+    monkeypatch.setattr(M, "openvino_has_bf16", lambda: True)
+    monkeypatch.setattr(M, "PART_PRECISIONS", dict.fromkeys(M.PART_PRECISIONS, "f32"))
+    whole, split = Model(threads=1, engine="openvino"), Model(threads=1, engine="openvino", precision="bf16")
+    assert len(split.session.compiled) == 3 and split.selects_rows
+    x = scan_patches(ROOT / "examples" / "milk.pcd", split.patch_size, 4)
+    rng = np.random.default_rng(0)
+    rows, _ = owned_rows(rng.random((4, split.patch_size)) < 0.5)
+    np.testing.assert_allclose(split.run(x), whole.run(x), atol=1e-6)
+    got = split.run(x, rows)
+    assert got.shape == (4, 4 * rows.shape[1], 3)
+    np.testing.assert_allclose(got, whole.run(x, rows), atol=1e-6)
+    np.testing.assert_allclose(got, M.rows_of_output(whole.run(x), rows, 4), atol=1e-6)

@@ -455,3 +455,10 @@ def test_several_inputs_load_the_noisy_model_once(tmp_path, monkeypatch):
     assert [f["noisy_model"] for f in files] == [None, str(default_noisy_model_path()), str(default_noisy_model_path())]
     assert [p for p in loaded if p == default_noisy_model_path()] == [default_noisy_model_path()]
     assert "2 noisy, upsampled with the noise-trained model punet_x4_noisy.onnx (--noisy-model none" in " ".join(res.stderr.split())
+
+
+def test_info_says_whether_a_model_computes_only_the_kept_rows(single_input_model):
+    res = runner.invoke(app, ["info"], terminal_width=200)
+    assert res.exit_code == 0 and "yes ('rows'): computes only the rows each patch keeps" in res.stdout
+    res = runner.invoke(app, ["info", str(single_input_model)], terminal_width=200)
+    assert res.exit_code == 0 and "no: computes every row of a patch" in res.stdout and "│ 1 " in res.stdout

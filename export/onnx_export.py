@@ -47,11 +47,12 @@ ROW_INPUT = "rows"
 def feed(session, points: np.ndarray, rows: np.ndarray | None = None) -> dict:
     """onnxruntime's input dict for ``points`` (B, P, 3) float32 on ``session``: with the file's
     row input, if it has one, set to ``rows`` (B, K) int64 or, for None, every row of each patch."""
+    from puup.model import every_row
+
     names = [i.name for i in session.get_inputs()]
     out = {names[0]: points}
     if ROW_INPUT in names[1:]:
-        b, p = points.shape[:2]
-        out[ROW_INPUT] = np.broadcast_to(np.arange(p), (b, p)).copy() if rows is None else rows
+        out[ROW_INPUT] = every_row(points) if rows is None else rows
     return out
 
 
@@ -163,9 +164,9 @@ def check_parity(model: PUNet, path: str | Path, *, seed: int = 0, tolerance: fl
     sizes = [(b, model.config.num_points) for b in PARITY_BATCHES]
     if wide_patches(model.config):
         sizes += [(1, w * model.config.num_points) for w in PARITY_WIDTHS]
+    selects = ROW_INPUT in [node.name for node in session.get_inputs()]
     for i, (b, n) in enumerate(sizes):
         x = random_unit_patches(b, n, seed=seed + i)
-        selects = ROW_INPUT in [i.name for i in session.get_inputs()]
         for rows in (None, sample_rows(b, n, seed=seed + i)) if selects else (None,):  # every row, and some
             got = session.run(None, feed(session, x, rows))[0]
             with torch.no_grad():

@@ -86,9 +86,11 @@ def quantize_model(src: str | Path, dst: str | Path, *, tolerance: float = INT8_
         check_default_domain(tmp)
         sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (src, tmp)]
         x = random_unit_patches(COMPARE_PATCHES, json.loads(meta["patch_size"]), seed=0)
-        rows = sample_rows(len(x), len(x[0]), seed=0)
-        diff = np.concatenate([np.abs(got - want).ravel() for want, got in zip(
-            *([s.run(None, feed(s, x, r))[0] for r in (None, rows)] for s in sessions))])
+        diffs = []
+        for rows in (None, sample_rows(len(x), len(x[0]), seed=0)):  # every row, and some (a file with the row input)
+            want, got = (s.run(None, feed(s, x, rows))[0] for s in sessions)
+            diffs.append(np.abs(got - want).ravel())
+        diff = np.concatenate(diffs)
         report = QuantReport(float(diff.max()), float(diff.mean()), tolerance)
         if not report.max_abs_diff <= tolerance:
             raise ValueError(f"the int8 copy differs from {src} by {report.max_abs_diff:.3g} > tolerance {tolerance:g}")

@@ -715,19 +715,16 @@ class Model:
             raise ValueError(f"patches have {points} points; model {self.path} takes {self.patch_size}, or a multiple "
                              f"of {self.patch_multiple} up to {self.max_patch_points}")
         patches = np.ascontiguousarray(patches, dtype=np.float32)
-        if rows is None:
-            out = self.session.run(patches)
-            self._check_output(out, len(patches), "a batch of patches", points)
+        if rows is not None:
+            rows = np.asarray(rows)
+            if rows.ndim != 2 or rows.shape[0] != len(patches) or rows.shape[1] < 1 or not np.issubdtype(rows.dtype, np.integer):
+                raise ValueError(f"rows must be (B, K) integers with B = {len(patches)} and K >= 1, got {rows.dtype} {rows.shape}")
+            if rows.min() < 0 or rows.max() >= points:
+                raise ValueError(f"rows must be in [0, {points}), got {rows.min()}..{rows.max()}")
+        if rows is not None and self.selects_rows:
+            out = self.session.run(patches, np.ascontiguousarray(rows, dtype=np.int64))
+            self._check_output(out, len(patches), "a batch of patches", rows.shape[1])
             return out
-        rows = np.asarray(rows)
-        if rows.ndim != 2 or rows.shape[0] != len(patches) or rows.shape[1] < 1 or not np.issubdtype(rows.dtype, np.integer):
-            raise ValueError(f"rows must be (B, K) integers with B = {len(patches)} and K >= 1, got {rows.dtype} {rows.shape}")
-        if rows.min() < 0 or rows.max() >= points:
-            raise ValueError(f"rows must be in [0, {points}), got {rows.min()}..{rows.max()}")
-        if not self.selects_rows:
-            out = self.session.run(patches)
-            self._check_output(out, len(patches), "a batch of patches", points)
-            return rows_of_output(out, rows, self.rate)
-        out = self.session.run(patches, np.ascontiguousarray(rows, dtype=np.int64))
-        self._check_output(out, len(patches), "a batch of patches", rows.shape[1])
-        return out
+        out = self.session.run(patches)
+        self._check_output(out, len(patches), "a batch of patches", points)
+        return out if rows is None else rows_of_output(out, rows, self.rate)

@@ -58,13 +58,12 @@ def _pointwise(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 
 def _block(d2: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
-    """The distances ``d2 (B, N, N)`` from the first N // rows points to the first N // cols
+    """The distances ``d2 (B, R, N)`` from the first R // rows points to the first N // cols
     (a divisor of 1: the whole axis, no slice)."""
-    n = d2.shape[1]
     if rows > 1:
-        d2 = d2[:, : n // rows]
+        d2 = d2[:, : d2.shape[1] // rows]
     if cols > 1:
-        d2 = d2[:, :, : n // cols]
+        d2 = d2[:, :, : d2.shape[2] // cols]
     return d2
 
 
@@ -328,7 +327,7 @@ class PUNet(nn.Module):
     def _interpolate(level_xyz: torch.Tensor, features: torch.Tensor, d2: torch.Tensor, kept: int) -> torch.Tensor:
         """`three_interpolate` of a level's features (its points: the first N // kept of the
         patch) to the rows of ``d2 (B, R, N)``, the distances from each wanted point to the patch's."""
-        return three_interpolate(None, level_xyz, features, d2[..., : d2.shape[2] // kept] if kept > 1 else d2)
+        return three_interpolate(None, level_xyz, features, _block(d2, 1, kept))
 
     def forward(self, xyz: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """xyz: (B, N, 3) FPS-ordered unit-sphere patches -> (B, r * N, 3).

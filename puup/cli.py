@@ -818,6 +818,7 @@ _TRAIN_OVERRIDES = {
     "sampler.nonuniform_fraction": "--nonuniform",
     "sampler.fps_fraction": "--fps-inputs",
     "patches.patches_per_mesh": "--patches-per-mesh",
+    "denoised.noise": "--denoised-noise",
 }
 # The argument or flag behind each parameter name training.config's errors use (TrainOptions fields, settings).
 _TRAIN_FLAGS = {
@@ -891,6 +892,7 @@ def train(
     fps_inputs: Optional[float] = typer.Option(None, "--fps-inputs", help=f"Fraction of patches whose input is an evenly spaced (farthest-point) subset. {_recipe_default('sampler.fps_fraction')}", rich_help_panel="Recipe", show_default=False),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from the weights of this checkpoint (.pt of the same recipe) or model (.onnx), e.g. to fine-tune. Default: random weights.", rich_help_panel="Run", show_default=False),
     patches_per_mesh: Optional[int] = typer.Option(None, "--patches-per-mesh", help=f"Patches cut from each mesh. {_recipe_default('patches.patches_per_mesh')}", rich_help_panel="Recipe", show_default=False),
+    denoised_noise: Optional[str] = typer.Option(None, "--denoised-noise", help="Train a noise-trained model (for puup upsample --noisy-model) on what puup's noisy path gives it: Poisson-disk samples of each mesh with Gaussian noise of a sigma in LOW,HIGH x its bounding-box diagonal, denoised as puup upsample denoises them for that model; validated on noisy inputs only (--val-noise, default LOW,HIGH). Default: off.", rich_help_panel="Recipe", show_default=False),
     threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads. Default: torch's.", rich_help_panel="Run", show_default=False),
     settings: list[str] = typer.Option([], "--set", help="Any setting of training/config.py as SECTION.FIELD=VALUE (VALUE in JSON, or a bare string), repeatable, e.g. --set loss.alpha=0 --set network.aggregation=last. Default: none.", rich_help_panel="Recipe", show_default=False),
     export: bool = typer.Option(True, "--export/--no-export", help="Export best.pt to RUNS/NAME/model.onnx at the end.", rich_help_panel="Run"),
@@ -913,10 +915,18 @@ def train(
                 levels = tuple(float(v) for v in val_noise.split(",") if v.strip())
             except ValueError:
                 raise InputError(f"--val-noise must be comma-separated numbers, e.g. 0.005,0.01, got {val_noise!r}") from None
+        pair_noise = None
+        if denoised_noise is not None:
+            try:
+                pair_noise = tuple(float(v) for v in denoised_noise.split(","))
+            except ValueError:
+                pair_noise = ()
+            if len(pair_noise) != 2:
+                raise InputError(f"--denoised-noise must be two numbers LOW,HIGH, e.g. 0.0025,0.015, got {denoised_noise!r}")
         given = {"--seed": seed, "--val-every": val_every, "--val-noise": levels, "--batch-size": batch_size, "--lr": lr,
                  "--loss": loss, "--repulsion-h": repulsion_h, "--jitter": jitter, "--noise": noise,
                  "--noise-fraction": noise_fraction, "--nonuniform": nonuniform, "--fps-inputs": fps_inputs,
-                 "--patches-per-mesh": patches_per_mesh}
+                 "--patches-per-mesh": patches_per_mesh, "--denoised-noise": pair_noise}
         overrides = {path: given[flag] for path, flag in _TRAIN_OVERRIDES.items() if given[flag] is not None}
         for key, value in _parse_settings(settings).items():
             if key in overrides:
@@ -962,7 +972,8 @@ def train(
         if not quiet:
             cd = result.best.get("val_cd")
             score = f", best val CD {cd * 1e3:.3f}e-3 at step {result.best.get('step')}" if cd is not None else ""
-            after = (f"puup upsample SCAN --model {result.model_path}" if result.model_path
+            flag = "--noisy-model" if cfg.denoised.noise else "--model"
+            after = (f"puup upsample SCAN {flag} {result.model_path}" if result.model_path
                      else f"python -m export {result.run_dir / 'best.pt'} -o model.onnx")
             err_console.print(f"Trained {result.steps} steps in {result.seconds / 60:.1f} min{score} -> {after}")
 

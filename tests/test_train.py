@@ -212,6 +212,7 @@ def test_config_json_holds_the_full_resolved_config(trained_run):
         (["--name", "a/b"], "--name must be a folder name"),
         (["--val", "/nonexistent/val"], "--val /nonexistent/val is not a folder"),
         (["--resume"], "--resume needs "),
+        (["--denoised-noise", "0.02,0.01"], "--denoised-noise must be () or (low, high) with 0 < low <= high, got (0.02, 0.01)"),
     ],
 )
 def test_bad_options_are_one_error_line_naming_the_flag(mesh_folders, tmp_path, flags, message):
@@ -299,3 +300,27 @@ def test_ablation_networks_export_and_upsample(mesh_folders, tmp_path, setting):
     assert model.info.metadata["network"][key.split(".")[1]] == value
     out = model.run(np.random.default_rng(0).uniform(-0.5, 0.5, (2, 256, 3)).astype(np.float32))
     assert out.shape == (2, 1024, 3) and np.isfinite(out).all()
+
+
+def test_denoised_pairs_train_a_noise_model_validated_on_noisy_inputs(mesh_folders, tmp_path):
+    runs = tmp_path / "runs"
+    res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--runs", str(runs), "--name", "noisy", "--steps", "1",
+                              "--batch-size", "2", "--denoised-noise", "0.008,0.012", "--set", "denoised.cloud_points=512",
+                              "--set", "denoised.draws=1", "--set", "denoised.patches_per_cloud=2", "--seed", "1"])
+    assert res.exit_code == 0, res.stderr + str(res.exception)
+    assert "4 denoised pairs from 2 of 2 noisy clouds" in res.stderr  # broken.off skipped; sphere and torus, 2 each
+    assert f"--noisy-model {runs / 'noisy' / 'model.onnx'}" in res.stderr.replace("\n", "")  # rich wraps lines
+    val = [json.loads(line) for line in (runs / "noisy" / "log.jsonl").read_text().splitlines() if "val_cd" in line]
+    # Noisy val inputs only, at the ends of the pairs' noise range (no --val-noise given), through the noisy path.
+    assert len(val) == 1 and sorted(val[0]["per_shape_cd"]) == ["box@0.008", "box@0.012"]
+    saved = json.loads((runs / "noisy" / "config.json").read_text())
+    assert saved["config"]["denoised"]["noise"] == [0.008, 0.012] and saved["config"]["denoised"]["draws"] == 1
+
+
+@pytest.mark.parametrize("value", ["0.01", "a,b", "0.01,0.02,0.03"])
+def test_denoised_noise_needs_two_levels(mesh_folders, tmp_path, value):
+    res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--runs", str(tmp_path / "runs"), "--quiet",
+                              "--denoised-noise", value])
+    lines = res.stderr.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1 and "--denoised-noise must be two numbers LOW,HIGH" in lines[0], res.stderr
+    assert not (tmp_path / "runs").exists()

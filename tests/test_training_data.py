@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -12,8 +13,9 @@ from scipy.spatial import cKDTree
 from puup.errors import InputError
 from puup.geometry import sample_farthest_points
 from training import data
-from training.config import PatchConfig, SamplerConfig
+from training.config import DenoisedConfig, PatchConfig, SamplerConfig
 from training.data import (
+    PairSampler,
     PatchSampler,
     build_mesh_patches,
     build_patches,
@@ -585,3 +587,118 @@ def test_noise_settings_are_checked():
         SamplerConfig(noise_max=-0.1)
     with pytest.raises(ValueError, match="noise_fraction in \\[0, 1\\], got 0.0, 1.5"):
         SamplerConfig(noise_fraction=1.5)
+
+
+# --- denoised pairs (the noise-trained model's inputs) --------------------------------------------
+
+PAIRS = DenoisedConfig(noise=(0.008, 0.012), cloud_points=512, draws=2, patches_per_cloud=3)
+
+
+def test_denoised_pairs_on_a_plane_are_denoised_inputs_and_clean_gts():
+    vertices, faces = grid_mesh(4, 4, 2.0, 2.0)
+    inputs, gts, levels, kept = data.mesh_denoised_pairs(vertices, faces, PAIRS, n_in=64, rate=4,
+                                                         rng=np.random.default_rng(0))
+    assert inputs.shape == (6, 64, 3) and gts.shape == (6, 256, 3) and inputs.dtype == gts.dtype == np.float32
+    assert kept.tolist() == [True, True] and np.all((levels >= 0.008) & (levels <= 0.012))
+    # Normalised, the square's half-diagonal is 1 and its bounding-box diagonal 2: noise sigma = 2 x level.
+    assert np.abs(gts[..., 2]).max() < 1e-6  # the gt is a clean sample of the plane
+    sigma = 2 * levels.min()
+    assert 0.02 * sigma < np.sqrt(np.mean(inputs[..., 2] ** 2)) < 0.35 * sigma  # denoised, not clean
+    for patch, gt in zip(inputs, gts):
+        assert fps_violation(patch) < 1e-6  # FPS order from row 0, the patch's seed
+        reach_in = np.linalg.norm(patch - patch[0], axis=1).max()
+        reach_gt = np.linalg.norm(gt - patch[0], axis=1).max()
+        assert 0.8 < reach_gt / reach_in < 1.25  # rate x as many gt points nearest the same seed: the same region
+
+
+def test_denoise_as_puup_is_the_pipelines_noisy_path():
+    from puup import defaults
+    from puup.refine import denoise_points, estimate_noise, noisy_denoise_neighbours
+
+    vertices, faces = grid_mesh(4, 4, 2.0, 2.0)
+    from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
+
+    clean = sample_poisson_disk(normalise_mesh_vertices(vertices), faces, 512, rng=np.random.default_rng(1))
+    noisy = clean + np.random.default_rng(2).normal(0, 0.02, clean.shape)
+    noise = estimate_noise(noisy)
+    expected = denoise_points(noisy, k=noisy_denoise_neighbours(noise), sigma=noise.sigma,
+                              move_sigmas=defaults.NOISY_DENOISE_MOVE_SIGMAS)
+    assert np.array_equal(data.denoise_as_puup(noisy), expected)
+    assert data.denoise_as_puup(clean) is None  # puup would hand it to the clean model as it is
+
+
+def test_denoised_pairs_leave_out_clouds_puup_calls_clean(mesh_dir: Path):
+    quiet = DenoisedConfig(noise=(1e-6, 2e-6), cloud_points=512, draws=2, patches_per_cloud=3)
+    vertices, faces = grid_mesh(4, 4, 2.0, 2.0)
+    inputs, gts, levels, kept = data.mesh_denoised_pairs(vertices, faces, quiet, n_in=64, rate=4,
+                                                         rng=np.random.default_rng(0))
+    assert inputs.shape == (0, 64, 3) and gts.shape == (0, 256, 3) and kept.tolist() == [False, False]
+    with pytest.raises(InputError, match="no cloud was noisy enough"):
+        data.build_denoised_pairs(mesh_dir, quiet, n_in=64, rate=4)
+
+
+def test_build_denoised_pairs_caches_reloads_and_skips(mesh_dir: Path, tmp_path: Path):
+    built = data.build_denoised_pairs(mesh_dir, PAIRS, n_in=64, rate=4, cache_dir=tmp_path / "cache")
+    assert not built.from_cache and built.cache_path.name.startswith("pairs-")
+    assert "broken.off" in [s.path.name for s in built.skipped]
+    assert set(built.mesh_names) <= {"cube.off", "plane.off", "strip.off"} and "plane.off" in built.mesh_names
+    assert len(built.inputs) == len(built.gts) == len(built.mesh_index) == 3 * int(built.kept.sum())
+    again = data.build_denoised_pairs(mesh_dir, PAIRS, n_in=64, rate=4, cache_dir=tmp_path / "cache")
+    assert again.from_cache and again.cache_path == built.cache_path
+    for a, b in zip(built[:6], again[:6]):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    other = data.build_denoised_pairs(mesh_dir, dataclasses.replace(PAIRS, seed=1), n_in=64, rate=4,
+                                      cache_dir=tmp_path / "cache")
+    assert other.cache_path != built.cache_path and not np.array_equal(other.inputs[:1], built.inputs[:1])
+    with pytest.raises(InputError, match="cloud_points .512. must be at least the network's 1024"):
+        data.build_denoised_pairs(mesh_dir, PAIRS, n_in=1024, rate=4)
+
+
+def test_pair_sampler_rotates_and_normalises_pairs_by_their_input():
+    rng = np.random.default_rng(0)
+    inputs = rng.normal(size=(5, 16, 3))
+    gts = np.concatenate([inputs] * 4, axis=1) + rng.normal(0, 0.01, (5, 64, 3))
+    sampler = PairSampler(inputs, gts, SamplerConfig())
+    batch = sampler.sample_batch(np.random.default_rng(3), 4)
+    assert batch.inputs.shape == (4, 16, 3) and batch.gts.shape == (4, 64, 3) and len(sampler) == 5
+    assert np.abs(batch.inputs.mean(axis=1)).max() < 1e-5
+    assert np.allclose(np.linalg.norm(batch.inputs, axis=2).max(axis=1), 1, atol=1e-5)
+    again = sampler.sample_batch(np.random.default_rng(3), 4)
+    assert np.array_equal(batch.inputs, again.inputs) and np.array_equal(batch.gts, again.gts)
+    # One similarity per pair: each gt point keeps its distance to its input point, in the input's scale.
+    for x, g in zip(batch.inputs, batch.gts):
+        match = [i for i in range(5) if np.allclose(
+            np.linalg.norm(x[:, None] - x[None], axis=2) / np.linalg.norm(x[0] - x[1]),
+            np.linalg.norm(inputs[i][:, None] - inputs[i][None], axis=2) / np.linalg.norm(inputs[i][0] - inputs[i][1]), atol=1e-4)]
+        assert len(match) == 1
+        i = match[0]
+        scale = np.linalg.norm(x[0] - x[1]) / np.linalg.norm(inputs[i][0] - inputs[i][1])
+        assert np.allclose(np.linalg.norm(g[:16] - x, axis=1), np.linalg.norm(gts[i][:16] - inputs[i], axis=1) * scale, atol=1e-4)
+    with pytest.raises(ValueError, match="gt points per pair .60. must be rate 4 x the input's 16"):
+        PairSampler(inputs, gts[:, :60], SamplerConfig())
+    with pytest.raises(ValueError, match="same number of pairs"):
+        PairSampler(inputs, gts[:3], SamplerConfig())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"noise": (0.02, 0.01)}, "noise must be"),
+        ({"noise": (0.01,)}, "noise must be"),
+        ({"noise": (0.0, 0.01)}, "noise must be"),
+        ({"draws": 0}, "draws must be an integer >= 1"),
+        ({"patches_per_cloud": 0}, "patches_per_cloud must be an integer >= 1"),
+        ({"cloud_points": 8}, "cloud_points must be an integer >= 16"),
+    ],
+)
+def test_denoised_settings_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DenoisedConfig(**kwargs)
+
+
+def test_denoised_clouds_must_hold_a_patch():
+    from training.config import FAST
+
+    with pytest.raises(ValueError, match="cloud_points must be at least the network's 256 input points"):
+        FAST.with_overrides({"denoised.noise": [0.005, 0.01], "denoised.cloud_points": 128})
+    assert FAST.with_overrides({"denoised.cloud_points": 128}).denoised.cloud_points == 128  # off: not used

@@ -371,6 +371,43 @@ class ValidationConfig:
         _require(_is_count(self.val_nuc_disks, 0), "val_nuc_disks", "must be an integer >= 0", self.val_nuc_disks)
 
 
+@dataclass(frozen=True)
+class DenoisedConfig:
+    """Training pairs whose inputs are what `puup upsample` hands the noise-trained model
+    (training/data.py, ``build_denoised_pairs``): a Poisson-disk sample of each mesh plus
+    Gaussian noise, denoised as ``puup.pipeline.upsample_points`` does on its noisy path, cut
+    into the nearest-neighbour patches of the ball tiling; the gt is an independent clean
+    sample of the same mesh. Off (``noise = ()``) in both recipes: a run then trains on the
+    gt patches of ``patches`` as before.
+    """
+
+    # (low, high): each cloud's noise sigma is drawn uniformly in [low, high] x the mesh's bounding-box diagonal
+    # (the noise protocol of bench/upsampling.py); () = off. Clouds puup would not call noisy are left out.
+    noise: tuple[float, ...] = ()
+    # Points per noisy cloud: the 2,048 of the benchmark's protocol, whose 256-point patches cover 1/8 of a shape.
+    cloud_points: int = 2048
+    # Noisy clouds drawn per mesh (each its own sample, noise level and draw).
+    draws: int = 8
+    # Patches cut from each cloud around random seeds (a cloud of 2,048 points holds 8 disjoint ones).
+    patches_per_cloud: int = 20
+    # Seed of the samples, the noise and the patch seeds.
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "noise", tuple(self.noise))
+        _require(self.noise == () or (len(self.noise) == 2 and all(isinstance(p, (int, float)) for p in self.noise)
+                                      and 0 < self.noise[0] <= self.noise[1] < math.inf),
+                 "noise", "must be () or (low, high) with 0 < low <= high", self.noise)
+        _require(_is_count(self.cloud_points, 16), "cloud_points", "must be an integer >= 16", self.cloud_points)
+        _require(_is_count(self.draws, 1), "draws", "must be an integer >= 1", self.draws)
+        _require(_is_count(self.patches_per_cloud, 1), "patches_per_cloud", "must be an integer >= 1", self.patches_per_cloud)
+        _require(_is_count(self.seed, 0), "seed", "must be an integer >= 0", self.seed)
+
+    def to_json(self) -> str:
+        """The settings as canonical JSON (sorted keys), as hashed into the pair cache key."""
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
 # TrainConfig fields that are sections, and their classes.
 _SECTIONS = {
     "network": NetworkConfig,
@@ -379,6 +416,7 @@ _SECTIONS = {
     "loss": LossConfig,
     "schedule": ScheduleConfig,
     "validation": ValidationConfig,
+    "denoised": DenoisedConfig,
 }
 
 
@@ -397,6 +435,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    denoised: DenoisedConfig = field(default_factory=DenoisedConfig)
     # Seed of the network's initialisation, the batches and the augmentation.
     seed: int = 0
 
@@ -409,6 +448,8 @@ class TrainConfig:
         _require(self.patches.gt_points == net.rate * net.num_points, "gt_points",
                  f"must be the network's rate x num_points = {net.rate} x {net.num_points} = {net.rate * net.num_points}",
                  self.patches.gt_points)
+        _require(not self.denoised.noise or self.denoised.cloud_points >= net.num_points, "cloud_points",
+                 f"must be at least the network's {net.num_points} input points", self.denoised.cloud_points)
 
     def to_dict(self) -> dict:
         """Every setting as plain JSON types (tuples as lists once dumped)."""

@@ -54,12 +54,14 @@ from puup.io import MESH_SUFFIXES
 from puup.sampling import SurfaceSample, sample_surface_points  # noqa: F401 - part of this module's API
 from puup.sampling import corner_areas as _triangle_areas
 from puup.sampling import sample_in_triangles as _sample_in_triangles
-from training.config import PATCH_FPS_BUCKET_HEIGHT, PatchConfig, SamplerConfig
+from training.config import PATCH_FPS_BUCKET_HEIGHT, DenoisedConfig, PatchConfig, SamplerConfig
 
 logger = logging.getLogger(__name__)
 
 # Bump when the cache layout or the patch algorithm changes, so old caches are not reused.
 PATCH_CACHE_VERSION = 1
+# The same for the denoised pairs (build_denoised_pairs).
+PAIR_CACHE_VERSION = 1
 
 
 class SkippedFile(NamedTuple):
@@ -491,6 +493,169 @@ def build_patches(
     return result
 
 
+class PairSet(NamedTuple):
+    """Input and gt patches built together (`build_denoised_pairs`).
+
+    ``inputs: (P, n_in, 3)`` and ``gts: (P, gt_points, 3)`` float32 in normalised-mesh
+    units (each pair still to be normalised by its input, as at inference), ``mesh_index:
+    (P,) int64`` into ``mesh_names``; ``noise: (C,)`` the noise level of every cloud drawn
+    (fraction of the bounding-box diagonal) and ``kept: (C,) bool`` whether puup called it
+    noisy (only those give pairs); ``skipped``, ``cache_path``, ``from_cache`` as in PatchSet.
+    """
+
+    inputs: np.ndarray
+    gts: np.ndarray
+    mesh_index: np.ndarray
+    mesh_names: tuple[str, ...]
+    noise: np.ndarray
+    kept: np.ndarray
+    skipped: tuple[SkippedFile, ...]
+    cache_path: Path | None
+    from_cache: bool
+
+
+def _denoising_settings() -> dict:
+    """The puup defaults the noisy path's denoising depends on: part of the pair cache key."""
+    from puup import defaults
+
+    names = ("NOISE_NEIGHBOURS", "NOISE_SAMPLE", "NOISE_QUANTILE", "NOISE_QUANTILE_PER_SIGMA", "NOISE_THRESHOLD",
+             "COHERENCE_NEIGHBOURS", "NOISE_MAX_COHERENCE", "NOISY_DENOISE_SCALE", "NOISY_DENOISE_MIN_NEIGHBOURS",
+             "NOISY_DENOISE_MAX_NEIGHBOURS", "NOISY_DENOISE_MOVE_SIGMAS", "DENOISE_RESIDUAL_SIGMAS", "SEED")
+    return {n: getattr(defaults, n) for n in names}
+
+
+def pair_cache_key(files: list[Path], settings: DenoisedConfig, n_in: int, gt_points: int, digests: list[str]) -> str:
+    """sha256 hex digest over the pair cache version, the settings, the patch sizes, the
+    noisy path's denoising defaults and each file's name and content sha256."""
+    record = {
+        "version": PAIR_CACHE_VERSION, "settings": json.loads(settings.to_json()), "n_in": n_in, "gt_points": gt_points,
+        "denoising": _denoising_settings(), "files": [[p.name, d] for p, d in zip(files, digests)],
+    }
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+
+def denoise_as_puup(points: np.ndarray) -> np.ndarray | None:
+    """``points`` as `puup.pipeline.upsample_points` (``denoise="auto"``) gives them to the
+    noise-trained model: denoised with the noisy path's neighbours and move limit; None when
+    puup would not call them noisy (they would go to the clean model as they are)."""
+    from puup import defaults
+    from puup.refine import denoise_points, estimate_noise, is_noisy, noisy_denoise_neighbours
+
+    noise = estimate_noise(points)
+    if not is_noisy(noise):
+        return None
+    k = noisy_denoise_neighbours(noise)
+    return denoise_points(points, k=min(k, len(points) - 1), sigma=noise.sigma, move_sigmas=defaults.NOISY_DENOISE_MOVE_SIGMAS)
+
+
+def mesh_denoised_pairs(vertices: np.ndarray, faces: np.ndarray, settings: DenoisedConfig, *, n_in: int, rate: int,
+                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One mesh's pairs: ``settings.draws`` clouds of ``cloud_points`` Poisson-disk points of
+    the normalised mesh, each with Gaussian noise of sigma p x its bounding-box diagonal (p
+    uniform in ``settings.noise``), passed through `denoise_as_puup`; around
+    ``patches_per_cloud`` random seeds of a cloud the input is its ``n_in`` denoised points
+    nearest the seed in FPS order from the seed (a ball patch of the tiling), the gt the
+    ``rate x n_in`` points of an independent clean ``rate x cloud_points`` sample nearest
+    the same seed. Returns inputs, gts (float32), the clouds' levels and whether each was kept.
+    """
+    from scipy.spatial import cKDTree
+
+    from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
+
+    v = normalise_mesh_vertices(vertices)
+    diagonal = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    n = settings.cloud_points
+    per = min(settings.patches_per_cloud, n)
+    inputs, gts, levels, kept = [], [], [], []
+    for _ in range(settings.draws):
+        clean = sample_poisson_disk(v, faces, n, rng=rng)
+        dense = sample_poisson_disk(v, faces, rate * n, rng=rng)
+        level = float(rng.uniform(*settings.noise))
+        levels.append(level)
+        noisy = clean + rng.normal(0.0, level * diagonal, clean.shape)
+        seeds = rng.choice(n, per, replace=False)
+        denoised = denoise_as_puup(noisy)
+        kept.append(denoised is not None)
+        if denoised is None:
+            continue
+        _, near_in = cKDTree(denoised).query(denoised[seeds], n_in)
+        _, near_gt = cKDTree(dense).query(denoised[seeds], rate * n_in)
+        for rows_in, rows_gt in zip(near_in, near_gt):
+            patch = denoised[rows_in]
+            inputs.append(patch[sample_farthest_points(patch, n_in, start=0, exact=True)])
+            gts.append(dense[rows_gt])
+    shape_in, shape_gt = (0, n_in, 3), (0, rate * n_in, 3)
+    return (np.asarray(inputs, np.float32).reshape(-1, *shape_in[1:]) if inputs else np.zeros(shape_in, np.float32),
+            np.asarray(gts, np.float32).reshape(-1, *shape_gt[1:]) if gts else np.zeros(shape_gt, np.float32),
+            np.asarray(levels, np.float64), np.asarray(kept, bool))
+
+
+def build_denoised_pairs(
+    mesh_dir: str | Path,
+    settings: DenoisedConfig,
+    *,
+    n_in: int,
+    rate: int,
+    cache_dir: str | Path | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> PairSet:
+    """`mesh_denoised_pairs` of every mesh in ``mesh_dir`` (as `build_patches` lists them,
+    each seeded by its own content), cached as ``<cache_dir>/pairs-<key>.npz`` (key:
+    `pair_cache_key`). Raises InputError when no mesh gives a pair (none readable, or no
+    cloud noisy enough for puup's noisy path: raise ``settings.noise``)."""
+    from puup.io import read_mesh
+
+    if settings.noise == ():
+        raise ValueError("settings.noise is (): there is nothing to build")
+    if settings.cloud_points < n_in:
+        raise InputError(f"denoised.cloud_points ({settings.cloud_points}) must be at least the network's {n_in} input points")
+    mesh_dir = Path(mesh_dir)
+    files = _list_mesh_files(mesh_dir)
+    digests = [_file_digest(p) for p in files]
+    cache_path = None
+    if cache_dir is not None:
+        cache_path = Path(cache_dir) / f"pairs-{pair_cache_key(files, settings, n_in, rate * n_in, digests)[:20]}.npz"
+        if cache_path.is_file():
+            with np.load(cache_path, allow_pickle=False) as data:
+                skipped = tuple(SkippedFile(Path(p), r) for p, r in zip(data["skipped_paths"], data["skipped_reasons"]))
+                return PairSet(data["inputs"], data["gts"], data["mesh_index"], tuple(str(n) for n in data["mesh_names"]),
+                               data["noise"], data["kept"], skipped, cache_path, True)
+    inputs, gts, index, names, noise, kept, skipped = [], [], [], [], [], [], []
+    for i, (path, digest) in enumerate(zip(files, digests)):
+        try:
+            mesh = read_mesh(path)
+            rng = np.random.default_rng([settings.seed, int(digest[:16], 16)])
+            x, g, levels, ok = mesh_denoised_pairs(mesh.vertices, mesh.faces, settings, n_in=n_in, rate=rate, rng=rng)
+        except (InputError, ValueError) as exc:
+            logger.warning("skipping %s: %s", path, exc)
+            skipped.append(SkippedFile(path, str(exc)))
+        else:
+            noise.append(levels)
+            kept.append(ok)
+            if len(x):
+                inputs.append(x)
+                gts.append(g)
+                index.append(np.full(len(x), len(names), np.int64))
+                names.append(path.name)
+        if progress is not None:
+            progress(i + 1, len(files), path.name)
+    if not inputs:
+        raise InputError(f"no mesh in {mesh_dir} gave a pair; {len(skipped)} skipped, and no cloud was noisy enough for "
+                         "puup's noisy path (raise the denoised noise levels)")
+    result = PairSet(np.concatenate(inputs), np.concatenate(gts), np.concatenate(index), tuple(names),
+                     np.concatenate(noise), np.concatenate(kept), tuple(skipped), cache_path, False)
+    if cache_path is not None:
+        cache_path.parent.mkdir(parents=True, exist_ok=True)
+        from puup.io import atomic_path
+
+        with atomic_path(cache_path, suffix=".tmp.npz") as tmp:
+            np.savez(tmp, inputs=result.inputs, gts=result.gts, mesh_index=result.mesh_index,
+                     mesh_names=np.array(result.mesh_names, dtype=str), noise=result.noise, kept=result.kept,
+                     skipped_paths=np.array([str(s.path) for s in skipped], dtype=str),
+                     skipped_reasons=np.array([s.reason for s in skipped], dtype=str), settings=np.array(settings.to_json()))
+    return result
+
+
 # --- batches ------------------------------------------------------------------------------------
 
 
@@ -653,3 +818,41 @@ class PatchSampler:
             )
             pair = normalise_patch_pair(self._inputs_from_keys(gts, keys), gts)
             yield Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))
+
+
+class PairSampler:
+    """Draws training batches from pairs built together (`build_denoised_pairs`): numpy only.
+
+    ``inputs: (P, n, 3)``, ``gts: (P, rate x n, 3)``. Per pair: one random rotation
+    (``settings.rotate``), then the joint normalisation by the input's centroid and radius.
+    The inputs already are what the model meets, so the sampler's subsets, jitter and noise
+    augmentation do not apply.
+    """
+
+    def __init__(self, inputs: np.ndarray, gts: np.ndarray, settings: SamplerConfig = SamplerConfig()):
+        check_shape(inputs, ("P", "N", 3), name="inputs")
+        check_shape(gts, ("P", "M", 3), name="gts")
+        if len(inputs) == 0 or len(inputs) != len(gts):
+            raise ValueError(f"inputs and gts must hold the same number of pairs (at least 1), got {len(inputs)} and {len(gts)}")
+        if gts.shape[1] != settings.rate * inputs.shape[1]:
+            raise ValueError(f"gt points per pair ({gts.shape[1]}) must be rate {settings.rate} x the input's {inputs.shape[1]}")
+        self.inputs = np.ascontiguousarray(inputs, dtype=np.float32)
+        self.gts = np.ascontiguousarray(gts, dtype=np.float32)
+        self.settings = settings
+        self.n_in = inputs.shape[1]
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+    def sample_batch(self, rng: np.random.Generator, batch_size: int) -> Batch:
+        """A random batch (without replacement while ``batch_size`` <= P); the same ``rng``
+        state gives the same batch bit for bit."""
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        index = rng.choice(len(self.inputs), size=batch_size, replace=batch_size > len(self.inputs))
+        inputs, gts = self.inputs[index].astype(np.float64), self.gts[index].astype(np.float64)
+        if self.settings.rotate:
+            rot = random_rotations(rng, batch_size)
+            inputs, gts = inputs @ rot.transpose(0, 2, 1), gts @ rot.transpose(0, 2, 1)
+        pair = normalise_patch_pair(inputs, gts)
+        return Batch(pair.inputs.astype(np.float32), pair.gts.astype(np.float32))

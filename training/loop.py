@@ -51,12 +51,13 @@ class TorchRunner:
 
 
 def make_validation_set(val_dir: Path, *, n_input: int = ValidationConfig.val_input_points, rate: int = 4,
-                        seed: int = ValidationConfig.val_seed, noise: tuple[float, ...] = ()) -> list[dict]:
+                        seed: int = ValidationConfig.val_seed, noise: tuple[float, ...] = (),
+                        clean: bool = True) -> list[dict]:
     """Per val mesh: normalised mesh, Poisson-disk input (n_input) and gt (rate * n_input).
 
     For each level p in ``noise`` a second item of the mesh has the same input plus Gaussian
     noise of sigma p x the bounding-box diagonal (the noise protocol of bench/upsampling.py);
-    its gt stays clean.
+    its gt stays clean. clean=False: the noisy items only.
     """
     from puup.io import MESH_SUFFIXES, read_mesh
     from puup.sampling import normalise_mesh_vertices, sample_poisson_disk
@@ -75,22 +76,25 @@ def make_validation_set(val_dir: Path, *, n_input: int = ValidationConfig.val_in
         for p in noise:
             noisy = items[-1]["input"] + np.random.default_rng([seed, i, 1]).normal(0, p * diagonal, items[-1]["input"].shape)
             items.append({**items[-1], "name": f"{path.stem}@{p:g}", "input": noisy})
-    return items
+    return items if clean else [item for item in items if "@" in item["name"]]
 
 
 # Disk size of the validation NUC: PU-Net's smallest (0.2 % of the area).
 VAL_NUC_P = 0.002
 
 
-def validate(runner, items: list[dict], *, nuc_disks: int = 0, seed: int = ValidationConfig.val_seed) -> dict:
+def validate(runner, items: list[dict], *, nuc_disks: int = 0, seed: int = ValidationConfig.val_seed,
+             noisy: bool = False) -> dict:
     """Mean Chamfer (PU-GAN convention) and point-to-surface distance over the val set,
-    and with ``nuc_disks`` > 0 the NUC at 0.2 % pooled over it (the same disks every time)."""
+    and with ``nuc_disks`` > 0 the NUC at 0.2 % pooled over it (the same disks every time).
+    noisy: runner is a noise-trained model, run as `puup upsample` runs one (its
+    ``noisy_model``: on a noisy input, after the noisy path's denoising)."""
     from puup.metrics import chamfer_distance, disk_counts, nuc_from_counts, point_to_surface
     from puup.pipeline import upsample_points
 
     cds, p2s, counts, sizes = [], [], [], []
     for item in items:
-        pred = upsample_points(item["input"], runner).points
+        pred = upsample_points(item["input"], runner, noisy_model=runner if noisy else None).points
         mesh = (item["vertices"], item["faces"])
         cds.append(chamfer_distance(pred, item["gt"]))
         p2s.append(float(np.mean(point_to_surface(pred, mesh))))
@@ -190,7 +194,7 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     invocation, whichever ends first (neither: the schedule's epochs over the patch set).
     on_step(step, fraction of the budget done, parts) drives a progress bar.
     """
-    from training.data import PatchSampler, build_patches
+    from training.data import PairSampler, PatchSampler, build_denoised_pairs, build_patches
     from training.losses import total_loss
     from training.network import PUNet
 
@@ -204,12 +208,23 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
 
     cache_dir = opts.cache_dir or (Path(opts.runs_dir) / ".cache")
     t_data = time.perf_counter()
-    patch_set = build_patches(opts.data_dir, cfg.patches, cache_dir=cache_dir)
-    for skipped in patch_set.skipped:
+    denoised = bool(cfg.denoised.noise)
+    if denoised:
+        pair_set = build_denoised_pairs(opts.data_dir, cfg.denoised, n_in=cfg.network.num_points, rate=cfg.network.rate,
+                                        cache_dir=cache_dir)
+        skipped_files = pair_set.skipped
+        sampler = PairSampler(pair_set.inputs, pair_set.gts, cfg.sampler)
+        what = (f"{len(sampler)} denoised pairs from {int(pair_set.kept.sum())} of {len(pair_set.kept)} noisy clouds "
+                "(the others were not noisy enough for puup's noisy path)")
+    else:
+        patch_set = build_patches(opts.data_dir, cfg.patches, cache_dir=cache_dir)
+        skipped_files = patch_set.skipped
+        sampler = PatchSampler(patch_set.patches, cfg.sampler)
+        what = f"{len(sampler)} patches"
+    for skipped in skipped_files:
         log(f"skipped {skipped.path.name}: {skipped.reason}")
-    log(f"{len(patch_set.patches)} patches from {opts.data_dir} ({time.perf_counter() - t_data:.1f} s"
-        f"{', cached' if patch_set.from_cache else ''})")
-    sampler = PatchSampler(patch_set.patches, cfg.sampler)
+    log(f"{what} from {opts.data_dir} ({time.perf_counter() - t_data:.1f} s"
+        f"{', cached' if (pair_set if denoised else patch_set).from_cache else ''})")
 
     torch.manual_seed(cfg.seed)
     model = PUNet(cfg.network).to(opts.device)
@@ -234,8 +249,12 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     budget_s = opts.max_minutes * 60 if opts.max_minutes else None
     cpu_budget_s = opts.max_cpu_minutes * 60 if opts.max_cpu_minutes else None
 
+    # A run on denoised pairs trains a noise-trained model: it is validated on noisy inputs only, through the noisy
+    # path (at the ends of its noise range unless val_noise names levels).
+    val_noise = (val_cfg.val_noise or cfg.denoised.noise) if denoised else val_cfg.val_noise
     val_items = make_validation_set(
-        opts.val_dir, n_input=val_cfg.val_input_points, rate=cfg.network.rate, seed=val_cfg.val_seed, noise=val_cfg.val_noise
+        opts.val_dir, n_input=val_cfg.val_input_points, rate=cfg.network.rate, seed=val_cfg.val_seed, noise=val_noise,
+        clean=not denoised,
     ) if opts.val_dir else []
 
     # Plain values only (str, int, float, dicts, lists), so checkpoints load with weights_only=True.
@@ -269,7 +288,8 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         validated_at = step
         cpu_at = cpu_total()
         model.eval()
-        scores = validate(TorchRunner(model, opts.device), val_items, nuc_disks=val_cfg.val_nuc_disks, seed=val_cfg.val_seed)
+        scores = validate(TorchRunner(model, opts.device), val_items, nuc_disks=val_cfg.val_nuc_disks, seed=val_cfg.val_seed,
+                          noisy=denoised)
         model.train()
         log_file.write(json.dumps({"step": step, "elapsed": round(elapsed, 1), "cpu": round(cpu_at, 1), **scores}) + "\n")
         log_file.flush()

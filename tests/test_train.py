@@ -324,3 +324,18 @@ def test_denoised_noise_needs_two_levels(mesh_folders, tmp_path, value):
     lines = res.stderr.strip().splitlines()
     assert res.exit_code == 2 and len(lines) == 1 and "--denoised-noise must be two numbers LOW,HIGH" in lines[0], res.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_each_checkpoint_carries_its_own_validation(mesh_folders, tmp_path):
+    from training.checkpoint import load_checkpoint
+
+    runs = tmp_path / "runs"
+    res = runner.invoke(app, ["train", str(mesh_folders / "train"), "--runs", str(runs), "--name", "m", "--steps", "2",
+                              "--val-every", "1", "--batch-size", "2", "--patches-per-mesh", "3", "--quiet", "--no-export"])
+    assert res.exit_code == 0, res.stderr + str(res.exception)
+    val = {r["step"]: r["val_cd"] for r in map(json.loads, (runs / "m" / "log.jsonl").read_text().splitlines()) if "val_cd" in r}
+    assert sorted(val) == [1, 2]
+    last, best = load_checkpoint(runs / "m" / "last.pt"), load_checkpoint(runs / "m" / "best.pt")
+    assert last["step"] == 2 and last["metrics"] == {"val_cd": val[2], "val_p2s": last["metrics"]["val_p2s"], "step": 2}
+    best_step = min(val, key=val.get)
+    assert best["step"] == best_step and best["metrics"]["step"] == best_step and best["metrics"]["val_cd"] == val[best_step]

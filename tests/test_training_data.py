@@ -652,6 +652,8 @@ def test_build_denoised_pairs_caches_reloads_and_skips(mesh_dir: Path, tmp_path:
     assert other.cache_path != built.cache_path and not np.array_equal(other.inputs[:1], built.inputs[:1])
     with pytest.raises(InputError, match="cloud_points .512. must be at least the network's 1024"):
         data.build_denoised_pairs(mesh_dir, PAIRS, n_in=1024, rate=4)
+    with pytest.raises(ValueError, match=r"settings.noise is \(\): there is nothing to build"):
+        data.build_denoised_pairs(mesh_dir, DenoisedConfig(), n_in=64, rate=4)
 
 
 def test_pair_sampler_rotates_and_normalises_pairs_by_their_input():

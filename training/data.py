@@ -584,9 +584,7 @@ def mesh_denoised_pairs(vertices: np.ndarray, faces: np.ndarray, settings: Denoi
             patch = denoised[rows_in]
             inputs.append(patch[sample_farthest_points(patch, n_in, start=0, exact=True)])
             gts.append(dense[rows_gt])
-    shape_in, shape_gt = (0, n_in, 3), (0, rate * n_in, 3)
-    return (np.asarray(inputs, np.float32).reshape(-1, *shape_in[1:]) if inputs else np.zeros(shape_in, np.float32),
-            np.asarray(gts, np.float32).reshape(-1, *shape_gt[1:]) if gts else np.zeros(shape_gt, np.float32),
+    return (np.asarray(inputs, np.float32).reshape(-1, n_in, 3), np.asarray(gts, np.float32).reshape(-1, rate * n_in, 3),
             np.asarray(levels, np.float64), np.asarray(kept, bool))
 
 

@@ -276,13 +276,15 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
             "config": cfg.to_dict(), "model": model.state_dict(), "optimizer": optimiser.state_dict(),
             "step": step, "elapsed": elapsed, "cpu_elapsed": cpu_total(), "rng": rng.bit_generator.state, "best": best,
             "provenance": {**provenance_base, "steps": step, "wall_time_s": round(elapsed, 1)},
-            "metrics": {k: v for k, v in best.items() if k != "per_shape_cd"},
+            # this checkpoint's own validation: best's for best.pt; for last.pt the one at its step, if it had one
+            "metrics": {k: v for k, v in (best if path.name == "best.pt" else latest if latest.get("step") == step else {}).items() if k != "per_shape_cd"},
         })
 
     validated_at = -1
+    latest: dict = {}
 
     def run_validation(elapsed: float) -> None:
-        nonlocal best, validated_at
+        nonlocal best, validated_at, latest
         if not val_items or validated_at == step:
             return
         validated_at = step
@@ -295,8 +297,9 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         log_file.flush()
         nuc = f", NUC {scores['val_nuc']:.3f}" if "val_nuc" in scores else ""
         log(f"step {step}: val CD {scores['val_cd'] * 1e3:.3f}e-3, P2S {scores['val_p2s'] * 1e3:.3f}e-3{nuc}")
+        latest = {**scores, "step": step}
         if not best or scores["val_cd"] < best["val_cd"]:
-            best = {**scores, "step": step}
+            best = latest
             save(run_dir / "best.pt", elapsed)
 
     t0 = time.perf_counter()

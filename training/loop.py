@@ -215,7 +215,7 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
         skipped_files = pair_set.skipped
         sampler = PairSampler(pair_set.inputs, pair_set.gts, cfg.sampler)
         what = (f"{len(sampler)} denoised pairs from {int(pair_set.kept.sum())} of {len(pair_set.kept)} noisy clouds "
-                "(the others were not noisy enough for puup's noisy path)")
+                "(puup calls the others clean: they would not reach the noisy path)")
     else:
         patch_set = build_patches(opts.data_dir, cfg.patches, cache_dir=cache_dir)
         skipped_files = patch_set.skipped
@@ -272,12 +272,13 @@ def train(opts: TrainOptions, *, on_step: Callable[[int, float, dict], None] | N
     log_file = (run_dir / "log.jsonl").open("a")
 
     def save(path: Path, elapsed: float) -> None:
+        # this checkpoint's own validation: best's for best.pt; for last.pt the one at its step, if it had one
+        own = best if path.name == "best.pt" else latest if latest.get("step") == step else {}
         save_checkpoint(path, {
             "config": cfg.to_dict(), "model": model.state_dict(), "optimizer": optimiser.state_dict(),
             "step": step, "elapsed": elapsed, "cpu_elapsed": cpu_total(), "rng": rng.bit_generator.state, "best": best,
             "provenance": {**provenance_base, "steps": step, "wall_time_s": round(elapsed, 1)},
-            # this checkpoint's own validation: best's for best.pt; for last.pt the one at its step, if it had one
-            "metrics": {k: v for k, v in (best if path.name == "best.pt" else latest if latest.get("step") == step else {}).items() if k != "per_shape_cd"},
+            "metrics": {k: v for k, v in own.items() if k != "per_shape_cd"},
         })
 
     validated_at = -1

@@ -389,14 +389,45 @@ def patch_cache_key(files: list[Path], settings: PatchConfig, *, digests: list[s
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
 
-def _mesh_rng(settings: PatchConfig, digest: str) -> np.random.Generator:
+def _mesh_rng(seed: int, digest: str) -> np.random.Generator:
     # Seeded by the mesh's own content, so its patches do not depend on the other files in the folder.
-    return np.random.default_rng([settings.seed, int(digest[:16], 16)])
+    return np.random.default_rng([seed, int(digest[:16], 16)])
+
+
+def _skipped_arrays(skipped) -> dict[str, np.ndarray]:
+    """The skipped files as the two string arrays a cache file stores."""
+    return {"skipped_paths": np.array([str(s.path) for s in skipped], dtype=str),
+            "skipped_reasons": np.array([s.reason for s in skipped], dtype=str)}
+
+
+def _skipped_from(data) -> tuple[SkippedFile, ...]:
+    """The inverse of `_skipped_arrays` on a loaded cache file."""
+    return tuple(SkippedFile(Path(p), r) for p, r in zip(data["skipped_paths"], data["skipped_reasons"]))
+
+
+def _for_each_mesh(files: list[Path], digests: list[str], work, progress) -> tuple[list, list[SkippedFile]]:
+    """``work(path, mesh, digest)`` on every mesh file, in order: a file that cannot be read, or
+    whose work raises InputError or ValueError, is skipped, logged and listed.
+    Returns the ``(path, result)`` of the others and the skipped files."""
+    from puup.io import read_mesh
+
+    done, skipped = [], []
+    for i, (path, digest) in enumerate(zip(files, digests)):
+        try:
+            result = work(path, read_mesh(path), digest)
+        except (InputError, ValueError) as exc:
+            logger.warning("skipping %s: %s", path, exc)
+            skipped.append(SkippedFile(path, str(exc)))
+        else:
+            done.append((path, result))
+        if progress is not None:
+            progress(i + 1, len(files), path.name)
+    return done, skipped
 
 
 def _load_cache(path: Path) -> PatchSet:
     with np.load(path, allow_pickle=False) as data:
-        skipped = tuple(SkippedFile(Path(p), r) for p, r in zip(data["skipped_paths"], data["skipped_reasons"]))
+        skipped = _skipped_from(data)
         return PatchSet(
             data["patches"],
             data["mesh_index"],
@@ -420,8 +451,7 @@ def _save_cache(path: Path, result: PatchSet, settings: PatchConfig) -> None:
             mesh_index=result.mesh_index,
             radius=result.radius,
             mesh_names=np.array(result.mesh_names, dtype=str),
-            skipped_paths=np.array([str(s.path) for s in result.skipped], dtype=str),
-            skipped_reasons=np.array([s.reason for s in result.skipped], dtype=str),
+            **_skipped_arrays(result.skipped),
             settings=np.array(settings.to_json()),
         )
 
@@ -443,8 +473,6 @@ def build_patches(
     name)`` is called after each mesh. Raises InputError when the folder has no mesh
     files or none of them gives a patch.
     """
-    from puup.io import read_mesh
-
     mesh_dir = Path(mesh_dir)
     files = _list_mesh_files(mesh_dir)
     digests = [_file_digest(p) for p in files]
@@ -456,26 +484,21 @@ def build_patches(
             logger.info("loading %s", cache_path)
             return _load_cache(cache_path)
 
-    patches, mesh_index, radius, names, skipped = [], [], [], [], []
-    for i, (path, digest) in enumerate(zip(files, digests)):
-        try:
-            mesh = read_mesh(path)
-            mesh_patches, mesh_radius = build_mesh_patches(
-                mesh.vertices, mesh.faces, settings, rng=_mesh_rng(settings, digest), name=path.name
-            )
-            if len(mesh_patches) == 0:
-                raise InputError(f"mesh file {path} gave no patch of {settings.gt_points} points; it is too small")
-        except (InputError, ValueError) as exc:
-            logger.warning("skipping %s: %s", path, exc)
-            skipped.append(SkippedFile(path, str(exc)))
-        else:
-            patches.append(mesh_patches)
-            radius.append(mesh_radius)
-            mesh_index.append(np.full(len(mesh_patches), len(names), dtype=np.int64))
-            names.append(path.name)
-            logger.debug("%s: %d patches", path.name, len(mesh_patches))
-        if progress is not None:
-            progress(i + 1, len(files), path.name)
+    def work(path: Path, mesh, digest: str):
+        mesh_patches, mesh_radius = build_mesh_patches(mesh.vertices, mesh.faces, settings,
+                                                       rng=_mesh_rng(settings.seed, digest), name=path.name)
+        if len(mesh_patches) == 0:
+            raise InputError(f"mesh file {path} gave no patch of {settings.gt_points} points; it is too small")
+        logger.debug("%s: %d patches", path.name, len(mesh_patches))
+        return mesh_patches, mesh_radius
+
+    done, skipped = _for_each_mesh(files, digests, work, progress)
+    patches, mesh_index, radius, names = [], [], [], []
+    for path, (mesh_patches, mesh_radius) in done:
+        patches.append(mesh_patches)
+        radius.append(mesh_radius)
+        mesh_index.append(np.full(len(mesh_patches), len(names), dtype=np.int64))
+        names.append(path.name)
     if not patches:
         raise InputError(f"no mesh in {mesh_dir} gave a patch; {len(skipped)} skipped, see the log")
     result = PatchSet(
@@ -601,8 +624,6 @@ def build_denoised_pairs(
     each seeded by its own content), cached as ``<cache_dir>/pairs-<key>.npz`` (key:
     `pair_cache_key`). Raises InputError when no mesh gives a pair (none readable, or no
     cloud noisy enough for puup's noisy path: raise ``settings.noise``)."""
-    from puup.io import read_mesh
-
     if settings.noise == ():
         raise ValueError("settings.noise is (): there is nothing to build")
     if settings.cloud_points < n_in:
@@ -615,28 +636,19 @@ def build_denoised_pairs(
         cache_path = Path(cache_dir) / f"pairs-{pair_cache_key(files, settings, n_in, rate * n_in, digests)[:20]}.npz"
         if cache_path.is_file():
             with np.load(cache_path, allow_pickle=False) as data:
-                skipped = tuple(SkippedFile(Path(p), r) for p, r in zip(data["skipped_paths"], data["skipped_reasons"]))
                 return PairSet(data["inputs"], data["gts"], data["mesh_index"], tuple(str(n) for n in data["mesh_names"]),
-                               data["noise"], data["kept"], skipped, cache_path, True)
-    inputs, gts, index, names, noise, kept, skipped = [], [], [], [], [], [], []
-    for i, (path, digest) in enumerate(zip(files, digests)):
-        try:
-            mesh = read_mesh(path)
-            rng = np.random.default_rng([settings.seed, int(digest[:16], 16)])
-            x, g, levels, ok = mesh_denoised_pairs(mesh.vertices, mesh.faces, settings, n_in=n_in, rate=rate, rng=rng)
-        except (InputError, ValueError) as exc:
-            logger.warning("skipping %s: %s", path, exc)
-            skipped.append(SkippedFile(path, str(exc)))
-        else:
-            noise.append(levels)
-            kept.append(ok)
-            if len(x):
-                inputs.append(x)
-                gts.append(g)
-                index.append(np.full(len(x), len(names), np.int64))
-                names.append(path.name)
-        if progress is not None:
-            progress(i + 1, len(files), path.name)
+                               data["noise"], data["kept"], _skipped_from(data), cache_path, True)
+    done, skipped = _for_each_mesh(files, digests, lambda path, mesh, digest: mesh_denoised_pairs(
+        mesh.vertices, mesh.faces, settings, n_in=n_in, rate=rate, rng=_mesh_rng(settings.seed, digest)), progress)
+    inputs, gts, index, names, noise, kept = [], [], [], [], [], []
+    for path, (x, g, levels, ok) in done:
+        noise.append(levels)
+        kept.append(ok)
+        if len(x):
+            inputs.append(x)
+            gts.append(g)
+            index.append(np.full(len(x), len(names), np.int64))
+            names.append(path.name)
     if not inputs:
         raise InputError(f"no mesh in {mesh_dir} gave a pair; {len(skipped)} skipped, and no cloud was noisy enough for "
                          "puup's noisy path (raise the denoised noise levels)")
@@ -649,8 +661,7 @@ def build_denoised_pairs(
         with atomic_path(cache_path, suffix=".tmp.npz") as tmp:
             np.savez(tmp, inputs=result.inputs, gts=result.gts, mesh_index=result.mesh_index,
                      mesh_names=np.array(result.mesh_names, dtype=str), noise=result.noise, kept=result.kept,
-                     skipped_paths=np.array([str(s.path) for s in skipped], dtype=str),
-                     skipped_reasons=np.array([s.reason for s in skipped], dtype=str), settings=np.array(settings.to_json()))
+                     **_skipped_arrays(skipped), settings=np.array(settings.to_json()))
     return result
 
 
